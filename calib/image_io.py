@@ -1,0 +1,190 @@
+"""The project's one image reader: EXIF orientation applied, any mode to RGB float32 in [0, 1].
+
+Handles grayscale, RGBA (composited on black, alpha returned separately), palette, 16-bit and
+float images; rejects unreadable, empty, truncated and absurdly large files with an
+`ImageReadError` whose message names the file and the problem.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+#: Largest image accepted, in pixels (a decompression-bomb guard; ~ 16k x 12k).
+MAX_PIXELS = 200_000_000
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".pgm", ".ppm")
+
+
+class ImageReadError(ValueError):
+    """An image file could not be used; the message names the file and why."""
+
+
+@dataclass
+class LoadedImage:
+    """An image as the project uses it.
+
+    rgb: (H, W, 3) float32 in [0, 1], EXIF orientation applied.
+    alpha: (H, W) float32 in [0, 1] or None when the file has no alpha channel.
+    exif_orientation: the EXIF Orientation tag that was applied (1 = none).
+    original_mode: PIL mode of the file (e.g. "RGB", "L", "I;16", "RGBA").
+    """
+
+    path: Path | None
+    rgb: np.ndarray
+    alpha: np.ndarray | None
+    exif_orientation: int
+    original_mode: str
+
+    @property
+    def width(self) -> int:
+        return int(self.rgb.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.rgb.shape[0])
+
+    @property
+    def gray(self) -> np.ndarray:
+        """(H, W) float32 luminance (ITU-R BT.601 weights)."""
+        return rgb_to_gray(self.rgb)
+
+    def uint8(self) -> np.ndarray:
+        """(H, W, 3) uint8 RGB."""
+        return to_uint8(self.rgb)
+
+
+def rgb_to_gray(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) -> (H, W) with weights 0.299, 0.587, 0.114."""
+    rgb = np.asarray(rgb, dtype=np.float32)
+    return (rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114).astype(np.float32)
+
+
+def to_uint8(image: np.ndarray) -> np.ndarray:
+    """Float image in [0, 1] -> uint8 (rounded, clipped)."""
+    return np.clip(np.round(np.asarray(image) * 255.0), 0, 255).astype(np.uint8)
+
+
+def is_image_file(path: str | Path) -> bool:
+    return Path(path).suffix.lower() in IMAGE_EXTENSIONS
+
+
+def list_images(folder: str | Path) -> list[Path]:
+    """Image files of a folder (or of its `images/` subfolder), sorted by name."""
+    folder = Path(folder)
+    if (folder / "images").is_dir():
+        folder = folder / "images"
+    return sorted(p for p in folder.iterdir() if p.is_file() and is_image_file(p) and not p.name.startswith("."))
+
+
+def _pixels_to_float(array: np.ndarray, mode: str) -> np.ndarray:
+    if array.dtype == np.uint8:
+        return array.astype(np.float32) / 255.0
+    if array.dtype == np.uint16 or mode.startswith("I;16"):
+        return array.astype(np.float32) / 65535.0
+    if np.issubdtype(array.dtype, np.integer):
+        # 32-bit integer images ("I" mode) are almost always 16-bit data in disguise.
+        peak = 65535.0 if array.max(initial=0) <= 65535 else float(np.iinfo(array.dtype).max)
+        return np.clip(array.astype(np.float32) / peak, 0, 1)
+    if np.issubdtype(array.dtype, np.floating):
+        finite = np.nan_to_num(array.astype(np.float32), nan=0.0, posinf=1.0, neginf=0.0)
+        peak = float(finite.max(initial=0.0))
+        return np.clip(finite / peak if peak > 1.0 else finite, 0, 1)
+    if array.dtype == bool:
+        return array.astype(np.float32)
+    raise ImageReadError(f"unsupported pixel type {array.dtype}")
+
+
+def read_image(path: str | Path, max_pixels: int = MAX_PIXELS) -> LoadedImage:
+    """Read an image file as RGB float32 in [0, 1] with EXIF orientation applied.
+
+    Raises ImageReadError (message: "<file>: <problem>") for missing, empty, truncated,
+    corrupt or over-large files.
+    """
+    from PIL import Image, ImageOps, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.exists():
+        raise ImageReadError(f"{path}: file does not exist")
+    if not path.is_file():
+        raise ImageReadError(f"{path}: not a regular file")
+    if path.stat().st_size == 0:
+        raise ImageReadError(f"{path}: file is empty")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                w, h = im.size
+                if w * h > max_pixels:
+                    raise ImageReadError(f"{path}: image of {w}x{h} pixels exceeds the limit of {max_pixels} pixels")
+                if w == 0 or h == 0:
+                    raise ImageReadError(f"{path}: image has zero size")
+                orientation = int(im.getexif().get(0x0112, 1) or 1)
+                im.load()
+                im = ImageOps.exif_transpose(im)
+                return _convert(path, im, orientation)
+    except ImageReadError:
+        raise
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+        raise ImageReadError(f"{path}: refused as a possible decompression bomb ({exc})") from None
+    except UnidentifiedImageError:
+        raise ImageReadError(f"{path}: not a recognised image format (corrupt or not an image)") from None
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise ImageReadError(f"{path}: cannot decode image ({exc})") from None
+
+
+def _convert(path: Path | None, im, orientation: int) -> LoadedImage:
+    mode = im.mode
+    alpha = None
+    if mode == "P":
+        im = im.convert("RGBA") if "transparency" in im.info else im.convert("RGB")
+    elif mode in ("CMYK", "YCbCr", "LAB", "HSV"):
+        im = im.convert("RGB")
+    elif mode == "1":
+        im = im.convert("L")
+    elif mode == "LA" or mode == "PA":
+        im = im.convert("RGBA")
+    array = np.asarray(im)
+    if array.ndim == 2:
+        gray = _pixels_to_float(array, im.mode)
+        rgb = np.repeat(gray[..., None], 3, axis=2)
+    elif array.shape[2] == 4:
+        data = _pixels_to_float(array, im.mode)
+        alpha = data[..., 3].copy()
+        rgb = data[..., :3] * alpha[..., None]
+    elif array.shape[2] == 3:
+        rgb = _pixels_to_float(array, im.mode)
+    elif array.shape[2] == 2:
+        data = _pixels_to_float(array, im.mode)
+        alpha = data[..., 1].copy()
+        rgb = np.repeat((data[..., 0] * alpha)[..., None], 3, axis=2)
+    else:
+        raise ImageReadError(f"{path}: unsupported channel count {array.shape[2]}")
+    rgb = np.ascontiguousarray(rgb, dtype=np.float32)
+    if rgb.size == 0:
+        raise ImageReadError(f"{path}: image has zero size")
+    return LoadedImage(path, rgb, alpha, orientation, mode)
+
+
+def as_rgb_float(image: "np.ndarray | str | Path | LoadedImage") -> np.ndarray:
+    """Accept a path, a LoadedImage or an array (uint8/uint16/float, gray/RGB/RGBA) -> (H, W, 3) float32."""
+    if isinstance(image, LoadedImage):
+        return image.rgb
+    if isinstance(image, (str, Path)):
+        return read_image(image).rgb
+    array = np.asarray(image)
+    if array.ndim == 2:
+        array = array[..., None]
+    if array.ndim != 3 or array.shape[2] not in (1, 3, 4) or array.shape[0] == 0 or array.shape[1] == 0:
+        raise ImageReadError(f"array image must be (H, W), (H, W, 3) or (H, W, 4), got {array.shape}")
+    data = _pixels_to_float(array, "array")
+    if data.shape[2] == 1:
+        data = np.repeat(data, 3, axis=2)
+    elif data.shape[2] == 4:
+        data = data[..., :3] * data[..., 3:4]
+    return np.ascontiguousarray(data, dtype=np.float32)

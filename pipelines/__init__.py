@@ -1,0 +1,1 @@
+"""Command-line entry points: thin `main()` functions over calib/, depth/ and recon/."""

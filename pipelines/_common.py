@@ -1,0 +1,128 @@
+"""Shared plumbing of the commands: logging, one-line errors, atomic outputs, JSON."""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import json
+import logging
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+logger = logging.getLogger("pipelines")
+
+
+class UserError(Exception):
+    """A problem with the user's input or options; printed as one line, exit code 2."""
+
+
+def setup_logging(quiet: bool = False, verbose: bool = False) -> None:
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose else logging.INFO)
+    logging.basicConfig(level=level, format="%(levelname)s: %(message)s", stream=sys.stderr, force=True)
+
+
+def progress_enabled(quiet: bool) -> bool:
+    return not quiet
+
+
+def cli_entry(func: Callable[..., int | None]) -> Callable[..., int]:
+    """Wrap a command's main(): known errors become one line on stderr and exit code 2
+    (1 for unexpected errors, with the traceback only under DMCALIB_DEBUG=1)."""
+
+    @functools.wraps(func)
+    def wrapper(argv: list[str] | None = None) -> int:
+        from calib.image_io import ImageReadError
+
+        try:
+            code = func(argv)
+            return int(code or 0)
+        except KeyboardInterrupt:
+            print("error: interrupted; no partial output was kept", file=sys.stderr)
+            return 130
+        except (UserError, ImageReadError, FileNotFoundError, FileExistsError, ValueError) as exc:
+            if os.environ.get("DMCALIB_DEBUG"):
+                raise
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        except Exception as exc:  # noqa: BLE001 - last-resort message for users
+            if os.environ.get("DMCALIB_DEBUG"):
+                raise
+            print(f"error: {type(exc).__name__}: {exc} (set DMCALIB_DEBUG=1 for a traceback)", file=sys.stderr)
+            return 1
+
+    return wrapper
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Convert numpy types, dataclasses with to_json(), Paths and containers for json.dump."""
+    if hasattr(obj, "to_json") and callable(obj.to_json):
+        return to_jsonable(obj.to_json())
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def write_json(path: str | Path, data: Any) -> Path:
+    """Write JSON atomically (temporary name, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(to_jsonable(data), fh, indent=2)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+@contextlib.contextmanager
+def atomic_output_dir(out: str | Path, overwrite: bool = False) -> Iterator[Path]:
+    """Yield a temporary folder beside `out`; on success it replaces `out`, on failure it is removed.
+
+    An existing `out` is only replaced when `overwrite` is true.
+    """
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: output directory exists; pass --overwrite to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.replace(out, old)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
+def not_yet_available(name: str) -> Callable[[list[str] | None], int]:
+    def main(argv: list[str] | None = None) -> int:
+        print(f"{name}: not yet available in this version", file=sys.stderr)
+        return 2
+
+    return main
