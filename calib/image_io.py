@@ -8,11 +8,18 @@ float images; rejects unreadable, empty, truncated and absurdly large files with
 from __future__ import annotations
 
 import logging
+import struct
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import PIL.Image
 
 logger = logging.getLogger(__name__)
 
@@ -77,6 +84,8 @@ def is_image_file(path: str | Path) -> bool:
 def list_images(folder: str | Path) -> list[Path]:
     """Image files of a folder (or of its `images/` subfolder), sorted by name."""
     folder = Path(folder)
+    if not folder.is_dir():
+        raise ImageReadError(f"{folder}: not a directory")
     if (folder / "images").is_dir():
         folder = folder / "images"
     return sorted(p for p in folder.iterdir() if p.is_file() and is_image_file(p) and not p.name.startswith("."))
@@ -100,13 +109,27 @@ def _pixels_to_float(array: np.ndarray, mode: str) -> np.ndarray:
     raise ImageReadError(f"unsupported pixel type {array.dtype}")
 
 
-def read_image(path: str | Path, max_pixels: int = MAX_PIXELS) -> LoadedImage:
-    """Read an image file as RGB float32 in [0, 1] with EXIF orientation applied.
+def _raise_pillow_bomb_limit(max_pixels: int) -> None:
+    """Make Pillow's own decompression-bomb guard no stricter than ours.
 
-    Raises ImageReadError (message: "<file>: <problem>") for missing, empty, truncated,
-    corrupt or over-large files.
+    Pillow refuses images over 2 * Image.MAX_IMAGE_PIXELS (~179 MP by default) inside
+    Image.open, i.e. before our `max_pixels` check could accept a legitimate 200 MP photo.
+    Pillow documents this global as the application's setting; we only ever raise it,
+    and only as far as the project's own limit MAX_PIXELS.
     """
-    from PIL import Image, ImageOps, UnidentifiedImageError
+    from PIL import Image
+
+    wanted = (min(max_pixels, MAX_PIXELS) + 1) // 2
+    if Image.MAX_IMAGE_PIXELS is not None and Image.MAX_IMAGE_PIXELS < wanted:
+        Image.MAX_IMAGE_PIXELS = wanted
+
+
+@contextmanager
+def open_image_file(path: str | Path, max_pixels: int = MAX_PIXELS) -> Iterator["PIL.Image.Image"]:
+    """Open an image file with Pillow (lazily: pixels not decoded yet) after the checks that
+    read_image makes; any decoding problem inside the `with` block becomes an ImageReadError
+    ("<file>: <problem>"). The yielded image is in the stored (un-rotated) orientation."""
+    from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
     if not path.exists():
@@ -115,27 +138,67 @@ def read_image(path: str | Path, max_pixels: int = MAX_PIXELS) -> LoadedImage:
         raise ImageReadError(f"{path}: not a regular file")
     if path.stat().st_size == 0:
         raise ImageReadError(f"{path}: file is empty")
+    _raise_pillow_bomb_limit(max_pixels)
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            # our own max_pixels check below is the guard; Pillow's hard error stays active
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             with Image.open(path) as im:
                 w, h = im.size
                 if w * h > max_pixels:
                     raise ImageReadError(f"{path}: image of {w}x{h} pixels exceeds the limit of {max_pixels} pixels")
                 if w == 0 or h == 0:
                     raise ImageReadError(f"{path}: image has zero size")
-                orientation = int(im.getexif().get(0x0112, 1) or 1)
-                im.load()
-                im = ImageOps.exif_transpose(im)
-                return _convert(path, im, orientation)
+                yield im
     except ImageReadError:
         raise
-    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+    except Image.DecompressionBombError as exc:
         raise ImageReadError(f"{path}: refused as a possible decompression bomb ({exc})") from None
     except UnidentifiedImageError:
         raise ImageReadError(f"{path}: not a recognised image format (corrupt or not an image)") from None
-    except (OSError, SyntaxError, ValueError) as exc:
+    except (OSError, SyntaxError, ValueError, EOFError, struct.error) as exc:
         raise ImageReadError(f"{path}: cannot decode image ({exc})") from None
+
+
+def exif_orientation(im) -> int:
+    """EXIF Orientation (1..8) of an open PIL image; 1 when absent, invalid or unreadable."""
+    try:
+        value = im.getexif().get(0x0112, 1)
+        if isinstance(value, (tuple, list)):
+            value = value[0] if value else 1
+        orientation = int(value or 1)
+    except Exception as exc:  # noqa: BLE001 - Pillow's EXIF parser raises assorted types on corrupt data
+        logger.warning("%s: unreadable EXIF data ignored (%s)", getattr(im, "filename", "image"), exc)
+        return 1
+    return orientation if 1 <= orientation <= 8 else 1
+
+
+def read_image(path: str | Path, max_pixels: int = MAX_PIXELS) -> LoadedImage:
+    """Read an image file as RGB float32 in [0, 1] with EXIF orientation applied.
+
+    Raises ImageReadError (message: "<file>: <problem>") for missing, empty, truncated,
+    corrupt or over-large files.
+    """
+    from PIL import Image
+
+    # the transposes of ImageOps.exif_transpose, applied here so that the orientation we
+    # report is exactly the one applied (and corrupt EXIF only loses the rotation)
+    transpose = {
+        2: Image.Transpose.FLIP_LEFT_RIGHT,
+        3: Image.Transpose.ROTATE_180,
+        4: Image.Transpose.FLIP_TOP_BOTTOM,
+        5: Image.Transpose.TRANSPOSE,
+        6: Image.Transpose.ROTATE_270,
+        7: Image.Transpose.TRANSVERSE,
+        8: Image.Transpose.ROTATE_90,
+    }
+    path = Path(path)
+    with open_image_file(path, max_pixels) as im:
+        im.load()
+        orientation = exif_orientation(im)
+        if orientation != 1:
+            im = im.transpose(transpose[orientation])
+        return _convert(path, im, orientation)
 
 
 def _convert(path: Path | None, im, orientation: int) -> LoadedImage:
