@@ -194,11 +194,52 @@ def read_image(path: str | Path, max_pixels: int = MAX_PIXELS) -> LoadedImage:
     }
     path = Path(path)
     with open_image_file(path, max_pixels) as im:
-        im.load()
         orientation = exif_orientation(im)
+        if _is_16bit_colour_png(path, im):
+            return _read_16bit_colour_png(path, orientation, transpose)
+        im.load()
         if orientation != 1:
             im = im.transpose(transpose[orientation])
         return _convert(path, im, orientation)
+
+
+def _is_16bit_colour_png(path: Path, im) -> bool:
+    """Pillow decodes 16-bit RGB/RGBA PNGs at 8 bits; detect them from the IHDR chunk."""
+    if im.format != "PNG":
+        return False
+    with open(path, "rb") as fh:
+        header = fh.read(26)
+    return len(header) == 26 and header[24] == 16 and header[25] in (2, 6)
+
+
+def _read_16bit_colour_png(path: Path, orientation: int, transpose: dict) -> LoadedImage:
+    """Full-precision decode of a 16-bit colour PNG through OpenCV, orientation applied."""
+    import cv2
+    from PIL import Image
+
+    data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if data is None or data.dtype != np.uint16 or data.ndim != 3:
+        raise ImageReadError(f"{path}: cannot decode 16-bit PNG")
+    code = cv2.COLOR_BGRA2RGBA if data.shape[2] == 4 else cv2.COLOR_BGR2RGB
+    data = cv2.cvtColor(data, code)
+    ops = {
+        Image.Transpose.FLIP_LEFT_RIGHT: lambda a: a[:, ::-1],
+        Image.Transpose.ROTATE_180: lambda a: a[::-1, ::-1],
+        Image.Transpose.FLIP_TOP_BOTTOM: lambda a: a[::-1],
+        Image.Transpose.TRANSPOSE: lambda a: a.transpose(1, 0, 2),
+        Image.Transpose.ROTATE_270: lambda a: np.rot90(a, -1),
+        Image.Transpose.TRANSVERSE: lambda a: np.rot90(a, 2).transpose(1, 0, 2),
+        Image.Transpose.ROTATE_90: lambda a: np.rot90(a, 1),
+    }
+    if orientation != 1:
+        data = ops[transpose[orientation]](data)
+    values = data.astype(np.float32) / 65535.0
+    alpha = None
+    if values.shape[2] == 4:
+        alpha = np.ascontiguousarray(values[..., 3])
+        values = values[..., :3] * alpha[..., None]
+    mode = "RGBA;16" if alpha is not None else "RGB;16"
+    return LoadedImage(path, np.ascontiguousarray(values, dtype=np.float32), alpha, orientation, mode)
 
 
 def _convert(path: Path | None, im, orientation: int) -> LoadedImage:

@@ -307,3 +307,18 @@ def test_as_rgb_float(tmp_path):
 def test_rgb_to_gray_weights():
     rgb = np.array([[[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]], np.float32)
     np.testing.assert_allclose(rgb_to_gray(rgb)[0], [0.299, 0.587, 0.114], atol=1e-7)
+
+
+def test_16bit_colour_png_keeps_full_precision(tmp_path):
+    import cv2
+
+    values = np.random.default_rng(1).integers(0, 65536, (6, 9, 3)).astype(np.uint16)
+    path = tmp_path / "rgb16.png"
+    cv2.imwrite(str(path), values[..., ::-1])
+    image = read_image(path)
+    assert np.abs(image.rgb - values / 65535.0).max() < 1e-6
+    rgba = np.concatenate([values, np.full((6, 9, 1), 32768, np.uint16)], axis=2)
+    cv2.imwrite(str(tmp_path / "rgba16.png"), cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))
+    image = read_image(tmp_path / "rgba16.png")
+    assert np.allclose(image.alpha, 32768 / 65535.0)
+    assert np.abs(image.rgb - values / 65535.0 * (32768 / 65535.0)).max() < 1e-6
