@@ -1,0 +1,428 @@
+"""Bundle adjustment with one pinhole camera per image, optionally tied to a Manhattan frame.
+
+Unknowns: per camera the pose (cam_from_world rotation R_i, translation t_i), the focal f_i
+(square pixels) and the principal point c_i (OpenCV pixels); the 3D points X_j (world frame,
+arbitrary scale); optionally the rotation R_M whose columns are the scene's three orthogonal
+directions in the world frame.
+
+Residuals (pixels, divided by their sigma):
+- reprojection of point j in image i: f_i (R_i X_j + t_i)_xy / z + c_i - uv_ij;
+- for a line segment of image i assigned to Manhattan axis k: the distance of its end point to the
+  line through its midpoint and the vanishing point v = K_i R_i R_M e_k. These tie each camera's
+  principal point and focal to the scene's orthogonal directions; with narrow fields of view they
+  are what separates a principal-point shift from a rotation.
+
+Solver: Levenberg-Marquardt on the reduced camera system (Schur complement of the 3x3 point
+blocks), analytic Jacobians, Cauchy IRLS weights. The gauge is fixed by holding camera
+`reference` (pose) constant; the remaining scale freedom is absorbed by the damping and does not
+affect intrinsics. `covariance=True` returns the marginal covariance of each camera's
+(log f, cx, cy) from the inverse of the undamped reduced system.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+CAM_DOF = 9  # rotation (3), translation (3), log focal (1), principal point (2)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    v = np.asarray(v, dtype=np.float64)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices exp([w]x) for (..., 3) rotation vectors."""
+    w = np.asarray(w, dtype=np.float64)
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = skew(w)
+    small = theta < 1e-10
+    safe = np.where(small, 1.0, theta)
+    A = np.where(small, 1.0, np.sin(safe) / safe)
+    B = np.where(small, 0.5, (1 - np.cos(safe)) / safe**2)
+    return np.eye(3) + A * K + B * (K @ K)
+
+
+@dataclass
+class BundleProblem:
+    """State of a bundle adjustment; arrays are modified in place by `solve`.
+
+    R: (N, 3, 3) cam_from_world rotations; t: (N, 3); f: (N,) pixels; c: (N, 2) pixels (OpenCV).
+    points: (M, 3) world; obs_cam, obs_pt: (K,) indices; obs_uv: (K, 2) pixels.
+    Lines (optional): R_M (3, 3) world_from_manhattan; seg (L, 4) x1 y1 x2 y2 pixels; seg_cam (L,);
+    seg_axis (L,) in {0, 1, 2}.
+    refine_f / refine_c: (N,) bool per camera; fixed_pose: (N,) bool (at least one should be True).
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    f: np.ndarray
+    c: np.ndarray
+    points: np.ndarray
+    obs_cam: np.ndarray
+    obs_pt: np.ndarray
+    obs_uv: np.ndarray
+    refine_f: np.ndarray
+    refine_c: np.ndarray
+    fixed_pose: np.ndarray
+    R_M: np.ndarray | None = None
+    seg: np.ndarray | None = None
+    seg_cam: np.ndarray | None = None
+    seg_axis: np.ndarray | None = None
+    refine_manhattan: bool = True
+    sigma_point: float = 1.0
+    sigma_line: float | np.ndarray = 1.0  # scalar or (L,) per segment
+    robust_scale: float = 2.0  # Cauchy scale in units of sigma
+    pp_prior_sigma: np.ndarray | None = None  # (N,) pixels; weak prior towards pp_prior
+    pp_prior: np.ndarray | None = None  # (N, 2)
+
+    @property
+    def n_cams(self) -> int:
+        return len(self.f)
+
+    @property
+    def has_lines(self) -> bool:
+        return self.R_M is not None and self.seg is not None and len(self.seg) > 0
+
+    def copy(self) -> "BundleProblem":
+        kw = {}
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            kw[name] = value.copy() if isinstance(value, np.ndarray) else value
+        return BundleProblem(**kw)
+
+
+@dataclass
+class BundleReport:
+    """Outcome of `solve`: costs (robust, whitened), iterations, per-camera reprojection RMS (px)
+    over inlier observations, the line RMS (px), and optionally covariances of (log f, cx, cy)."""
+
+    initial_cost: float
+    final_cost: float
+    iterations: int
+    rms_point: float
+    rms_line: float
+    rms_per_camera: np.ndarray
+    n_obs_per_camera: np.ndarray
+    n_lines_per_camera: np.ndarray
+    intrinsics_cov: np.ndarray | None = None  # (N, 3, 3) over (log f, cx, cy); inf where fixed
+    notes: list[str] = field(default_factory=list)
+
+
+# --- residuals and Jacobians ---------------------------------------------------------------------
+def _point_terms(p: BundleProblem, with_jac: bool):
+    R = p.R[p.obs_cam]
+    Xc = np.einsum("kij,kj->ki", R, p.points[p.obs_pt]) + p.t[p.obs_cam]
+    z = Xc[:, 2]
+    f = p.f[p.obs_cam]
+    xn, yn = Xc[:, 0] / z, Xc[:, 1] / z
+    proj = np.column_stack([f * xn + p.c[p.obs_cam, 0], f * yn + p.c[p.obs_cam, 1]])
+    r = (proj - p.obs_uv) / p.sigma_point
+    if not with_jac:
+        return r, z
+    K = len(z)
+    dproj_dXc = np.zeros((K, 2, 3))
+    dproj_dXc[:, 0, 0] = f / z
+    dproj_dXc[:, 0, 2] = -f * xn / z
+    dproj_dXc[:, 1, 1] = f / z
+    dproj_dXc[:, 1, 2] = -f * yn / z
+    RX = Xc - p.t[p.obs_cam]
+    Jc = np.zeros((K, 2, CAM_DOF))
+    Jc[:, :, 0:3] = dproj_dXc @ (-skew(RX))
+    Jc[:, :, 3:6] = dproj_dXc
+    Jc[:, 0, 6] = f * xn
+    Jc[:, 1, 6] = f * yn
+    Jc[:, 0, 7] = 1.0
+    Jc[:, 1, 8] = 1.0
+    Jp = dproj_dXc @ R
+    return r, z, Jc / p.sigma_point, Jp / p.sigma_point
+
+
+def _line_terms(p: BundleProblem, with_jac: bool):
+    seg = p.seg
+    cam = p.seg_cam
+    m = 0.5 * (seg[:, 0:2] + seg[:, 2:4])
+    p1 = np.column_stack([seg[:, 0:2], np.ones(len(seg))])
+    mt = np.column_stack([m, np.ones(len(seg))])
+    n = np.cross(p1, mt)
+    a = p.R_M[:, p.seg_axis].T  # (L, 3) world axis
+    Ri = p.R[cam]
+    d = np.einsum("lij,lj->li", Ri, a)
+    f = p.f[cam]
+    cx, cy = p.c[cam, 0], p.c[cam, 1]
+    v = np.column_stack([f * d[:, 0] + cx * d[:, 2], f * d[:, 1] + cy * d[:, 2], d[:, 2]])
+    w = v[:, 0:2] - v[:, 2:3] * m
+    D = np.maximum(np.linalg.norm(w, axis=1), 1e-12)
+    num = np.einsum("li,li->l", v, n)
+    sl = np.broadcast_to(np.asarray(p.sigma_line, dtype=np.float64), (len(seg),))
+    r = num / D / sl
+    if not with_jac:
+        return r
+    dD_dv = np.column_stack([w[:, 0], w[:, 1], -(w * m).sum(axis=1)]) / D[:, None]
+    dr_dv = n / D[:, None] - (num / D**2)[:, None] * dD_dv  # (L, 3)
+    Kmat = np.zeros((len(seg), 3, 3))
+    Kmat[:, 0, 0] = f
+    Kmat[:, 1, 1] = f
+    Kmat[:, 0, 2] = cx
+    Kmat[:, 1, 2] = cy
+    Kmat[:, 2, 2] = 1.0
+    dr_dd = np.einsum("li,lij->lj", dr_dv, Kmat)
+    Jc = np.zeros((len(seg), CAM_DOF))
+    Jc[:, 0:3] = np.einsum("lj,ljk->lk", dr_dd, -skew(d))
+    Jc[:, 6] = dr_dv[:, 0] * f * d[:, 0] + dr_dv[:, 1] * f * d[:, 1]
+    Jc[:, 7] = dr_dv[:, 0] * d[:, 2]
+    Jc[:, 8] = dr_dv[:, 1] * d[:, 2]
+    Jm = np.einsum("lj,ljk->lk", dr_dd, Ri @ (-skew(a)))
+    return r, Jc / sl[:, None], Jm / sl[:, None]
+
+
+def _group_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Sum rows of `values` (K, ...) into n groups by `index` (fast replacement for np.add.at)."""
+    from scipy.sparse import csr_matrix
+
+    K = len(index)
+    flat = values.reshape(K, -1)
+    A = csr_matrix((np.ones(K), (index, np.arange(K))), shape=(n, K))
+    return np.asarray(A @ flat).reshape((n,) + values.shape[1:])
+
+
+def _cauchy_weights(r_norm: np.ndarray, scale: float) -> np.ndarray:
+    return 1.0 / (1.0 + (r_norm / scale) ** 2)
+
+
+def _cauchy_cost(r_norm: np.ndarray, scale: float) -> float:
+    return float(0.5 * scale**2 * np.sum(np.log1p((r_norm / scale) ** 2)))
+
+
+def total_cost(p: BundleProblem) -> float:
+    r, z = _point_terms(p, False)
+    cost = _cauchy_cost(np.linalg.norm(r, axis=1), p.robust_scale)
+    cost += 1e6 * float(np.sum(z <= 0))  # points behind a camera are not allowed
+    if p.has_lines:
+        cost += _cauchy_cost(np.abs(_line_terms(p, False)), p.robust_scale)
+    if p.pp_prior_sigma is not None:
+        cost += 0.5 * float(np.sum(((p.c - p.pp_prior) / p.pp_prior_sigma[:, None]) ** 2))
+    return cost
+
+
+# --- the solver --------------------------------------------------------------------------------
+def _free_camera_mask(p: BundleProblem) -> np.ndarray:
+    mask = np.ones((p.n_cams, CAM_DOF), dtype=bool)
+    mask[p.fixed_pose, 0:6] = False
+    mask[~p.refine_f, 6] = False
+    mask[~p.refine_c, 7:9] = False
+    return mask
+
+
+def _normal_equations(p: BundleProblem):
+    """Whitened, IRLS-weighted normal equations: camera block (dense), camera-point blocks,
+    point blocks, gradients."""
+    N, M = p.n_cams, len(p.points)
+    nM = 3 if (p.has_lines and p.refine_manhattan) else 0
+    nc = N * CAM_DOF + nM
+    r, z, Jc, Jp = _point_terms(p, True)
+    w = _cauchy_weights(np.linalg.norm(r, axis=1), p.robust_scale)
+    Hcc = np.zeros((nc, nc))
+    gc = np.zeros(nc)
+    # camera-camera blocks from points
+    wJc = Jc * w[:, None, None]
+    wJp = Jp * w[:, None, None]
+    Hcam = _group_sum(p.obs_cam, np.matmul(wJc.transpose(0, 2, 1), Jc), N)
+    gcam = _group_sum(p.obs_cam, np.matmul(wJc.transpose(0, 2, 1), r[:, :, None])[..., 0], N)
+    # point blocks
+    Hpp = _group_sum(p.obs_pt, np.matmul(wJp.transpose(0, 2, 1), Jp), M)
+    gp = _group_sum(p.obs_pt, np.matmul(wJp.transpose(0, 2, 1), r[:, :, None])[..., 0], M)
+    Hcp_obs = np.matmul(wJc.transpose(0, 2, 1), Jp)  # (K, 9, 3) per observation
+    if p.has_lines:
+        rl, Jlc, Jlm = _line_terms(p, True)
+        wl = _cauchy_weights(np.abs(rl), p.robust_scale)
+        Hcam += _group_sum(p.seg_cam, np.einsum("l,li,lj->lij", wl, Jlc, Jlc), N)
+        gcam += _group_sum(p.seg_cam, (wl * rl)[:, None] * Jlc, N)
+        if nM:
+            Hmm = np.einsum("l,li,lj->ij", wl, Jlm, Jlm)
+            Hcm = _group_sum(p.seg_cam, np.einsum("l,li,lj->lij", wl, Jlc, Jlm), N)
+            Hcc[N * CAM_DOF :, N * CAM_DOF :] = Hmm
+            Hcc[: N * CAM_DOF, N * CAM_DOF :] = Hcm.reshape(N * CAM_DOF, 3)
+            Hcc[N * CAM_DOF :, : N * CAM_DOF] = Hcm.reshape(N * CAM_DOF, 3).T
+            gc[N * CAM_DOF :] = np.einsum("l,l,li->i", wl, rl, Jlm)
+    if p.pp_prior_sigma is not None:
+        s2 = p.pp_prior_sigma**2
+        Hcam[:, 7, 7] += 1.0 / s2
+        Hcam[:, 8, 8] += 1.0 / s2
+        gcam[:, 7:9] += (p.c - p.pp_prior) / s2[:, None]
+    for i in range(N):
+        Hcc[i * CAM_DOF : (i + 1) * CAM_DOF, i * CAM_DOF : (i + 1) * CAM_DOF] = Hcam[i]
+    gc[: N * CAM_DOF] = gcam.reshape(-1)
+    return Hcc, gc, Hcp_obs, Hpp, gp, nM
+
+
+def _schur(p: BundleProblem, Hcc, Hcp_obs, Hpp_inv):
+    """S = Hcc - Hcp Hpp^-1 Hpc with dense (cameras x points) blocks: every observation is one
+    (camera, point) block, so the blocks are scattered without accumulation and S is one BLAS
+    product. Returns (S, (Y, Hcp, Hpp_inv)) with Y = Hcp Hpp^-1."""
+    N, M = p.n_cams, len(Hpp_inv)
+    Y_obs = np.matmul(Hcp_obs, Hpp_inv[p.obs_pt])  # (K, 9, 3)
+    Y = np.zeros((N, CAM_DOF, M, 3))
+    Hcp = np.zeros((N, CAM_DOF, M, 3))
+    Y[p.obs_cam, :, p.obs_pt, :] = Y_obs
+    Hcp[p.obs_cam, :, p.obs_pt, :] = Hcp_obs
+    Y = Y.reshape(N * CAM_DOF, 3 * M)
+    Hcp = Hcp.reshape(N * CAM_DOF, 3 * M)
+    S = Hcc.copy()
+    S[: N * CAM_DOF, : N * CAM_DOF] -= Y @ Hcp.T
+    return S, (Y, Hcp, Hpp_inv)
+
+
+def _apply_step(p: BundleProblem, dcam: np.ndarray, dM: np.ndarray | None, dpts: np.ndarray) -> None:
+    p.R[:] = so3_exp(dcam[:, 0:3]) @ p.R
+    p.t += dcam[:, 3:6]
+    p.f *= np.exp(dcam[:, 6])
+    p.c += dcam[:, 7:9]
+    p.points += dpts
+    if dM is not None and p.R_M is not None:
+        p.R_M[:] = so3_exp(dM) @ p.R_M
+
+
+def solve(p: BundleProblem, max_iterations: int = 50, tol: float = 1e-7, covariance: bool = False) -> BundleReport:
+    """Levenberg-Marquardt; modifies `p` in place and returns a report."""
+    N = p.n_cams
+    free = _free_camera_mask(p)
+    cost = total_cost(p)
+    initial = cost
+    lam = 1e-3
+    it = 0
+    for it in range(1, max_iterations + 1):
+        Hcc, gc, Hcp_obs, Hpp, gp, nM = _normal_equations(p)
+        free_full = np.concatenate([free.reshape(-1), np.ones(nM, dtype=bool)])
+        improved = False
+        for _ in range(10):
+            Hpp_d = Hpp + lam * (np.einsum("kii->ki", Hpp)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
+            Hpp_inv = np.linalg.inv(Hpp_d)
+            S, (Y, Hcp, Pinv) = _schur(p, Hcc, Hcp_obs, Hpp_inv)
+            # reduced gradient
+            gred = gc.copy()
+            gred[: N * CAM_DOF] -= Y @ gp.reshape(-1)
+            Sf = S[np.ix_(free_full, free_full)]
+            diag = np.diag(Sf).copy()
+            Sf = Sf + lam * np.diag(np.maximum(diag, 1e-9)) + 1e-12 * np.eye(len(diag))
+            try:
+                dx_free = -np.linalg.solve(Sf, gred[free_full])
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            dx = np.zeros(len(free_full))
+            dx[free_full] = dx_free
+            dcam = dx[: N * CAM_DOF].reshape(N, CAM_DOF)
+            dM = dx[N * CAM_DOF :] if nM else None
+            # back-substitution for the points: dX_j = -Hpp_j^-1 (gp_j + Hpc_j dc)
+            rhs = (gp.reshape(-1) + Hcp.T @ dcam.reshape(-1)).reshape(-1, 3)
+            dpts = -np.einsum("mij,mj->mi", Pinv, rhs)
+            trial = p.copy()
+            _apply_step(trial, dcam, dM, dpts)
+            new_cost = total_cost(trial)
+            if np.isfinite(new_cost) and new_cost < cost:
+                rel = (cost - new_cost) / max(cost, 1e-12)
+                _copy_state(p, trial)
+                cost = new_cost
+                lam = max(lam / 3, 1e-9)
+                improved = True
+                break
+            lam *= 8
+        if not improved or rel < tol:
+            break
+    report = _report(p, initial, cost, it)
+    if covariance:
+        report.intrinsics_cov = intrinsics_covariance(p)
+    return report
+
+
+def _copy_state(dst: BundleProblem, src: BundleProblem) -> None:
+    dst.R[:] = src.R
+    dst.t[:] = src.t
+    dst.f[:] = src.f
+    dst.c[:] = src.c
+    dst.points[:] = src.points
+    if dst.R_M is not None:
+        dst.R_M[:] = src.R_M
+
+
+def intrinsics_covariance(p: BundleProblem) -> np.ndarray:
+    """(N, 3, 3) covariance of (log f, cx, cy) per camera (pixels for c), from the undamped reduced
+    system with the residual variance estimated from the robust inliers; inf for fixed entries."""
+    N = p.n_cams
+    free = _free_camera_mask(p)
+    Hcc, gc, Hcp_obs, Hpp, gp, nM = _normal_equations(p)
+    Hpp_inv = np.linalg.inv(Hpp + 1e-9 * np.eye(3))
+    S, _ = _schur(p, Hcc, Hcp_obs, Hpp_inv)
+    free_full = np.concatenate([free.reshape(-1), np.ones(nM, dtype=bool)])
+    Sf = S[np.ix_(free_full, free_full)]
+    # Jacobi scaling before the pseudo-inverse: parameters of very different units (radians,
+    # pixels, log focal) and the scale gauge (one null direction) are then handled robustly
+    d = np.sqrt(np.maximum(np.diag(Sf), 1e-300))
+    Sn = Sf / np.outer(d, d)
+    evals, evecs = np.linalg.eigh(Sn)
+    keep = evals > 1e-10 * max(float(evals.max()), 1e-300)
+    cov_f = (evecs[:, keep] / evals[keep]) @ evecs[:, keep].T / np.outer(d, d)
+    r, _ = _point_terms(p, False)
+    rn = np.linalg.norm(r, axis=1)
+    inl = rn < 3 * p.robust_scale
+    dof = max(1, 2 * int(inl.sum()) - int(free_full.sum()) - 3 * len(p.points))
+    s2 = float(np.sum(rn[inl] ** 2) / dof) if inl.any() else 1.0
+    s2 = max(s2, 1.0)  # never claim more precision than the stated sigmas
+    full = np.full((len(free_full), len(free_full)), np.inf)
+    idx = np.flatnonzero(free_full)
+    full[np.ix_(idx, idx)] = cov_f * s2
+    out = np.full((N, 3, 3), np.inf)
+    for i in range(N):
+        sl = slice(i * CAM_DOF + 6, i * CAM_DOF + 9)
+        out[i] = full[sl, sl]
+    return out
+
+
+def _report(p: BundleProblem, initial: float, final: float, iterations: int) -> BundleReport:
+    r, _ = _point_terms(p, False)
+    rn = np.linalg.norm(r, axis=1) * p.sigma_point
+    inl = rn < 3 * p.robust_scale * p.sigma_point
+    N = p.n_cams
+    rms = np.full(N, np.nan)
+    nobs = np.bincount(p.obs_cam, minlength=N)
+    for i in range(N):
+        sel = (p.obs_cam == i) & inl
+        if sel.any():
+            rms[i] = math.sqrt(float(np.mean(rn[sel] ** 2)))
+    rms_point = math.sqrt(float(np.mean(rn[inl] ** 2))) if inl.any() else float("nan")
+    rms_line = float("nan")
+    nlines = np.zeros(N, dtype=int)
+    if p.has_lines:
+        sl = np.broadcast_to(np.asarray(p.sigma_line, dtype=np.float64), (len(p.seg),))
+        rl = np.abs(_line_terms(p, False)) * sl
+        li = rl < 3 * p.robust_scale * sl
+        rms_line = math.sqrt(float(np.mean(rl[li] ** 2))) if li.any() else float("nan")
+        nlines = np.bincount(p.seg_cam[li], minlength=N)
+    return BundleReport(initial, final, iterations, rms_point, rms_line, rms, nobs, nlines)
+
+
+def point_residuals_px(p: BundleProblem) -> np.ndarray:
+    """(K,) reprojection error norms in pixels (inf for points behind the camera)."""
+    r, z = _point_terms(p, False)
+    out = np.linalg.norm(r, axis=1) * p.sigma_point
+    out[z <= 0] = np.inf
+    return out
+
+
+def line_residuals_px(p: BundleProblem) -> np.ndarray:
+    """(L,) end-point distances in pixels."""
+    if not p.has_lines:
+        return np.zeros(0)
+    return np.abs(_line_terms(p, False)) * np.broadcast_to(np.asarray(p.sigma_line, dtype=np.float64), (len(p.seg),))

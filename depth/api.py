@@ -1,0 +1,118 @@
+"""`depth.estimate`: metric depth for one image, from a depth file given by the user or (in a
+later version) the DM-Calib one-step diffusion depth model."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calib.camera import Intrinsics
+from depth.io import read_depth
+
+
+class DepthModelUnavailable(ValueError):
+    """The learned depth model was asked for but is not part of this version."""
+
+
+@dataclass
+class DepthResult:
+    """Metric depth of one image.
+
+    depth: (H, W) float32 z-depth in metres along the optical axis, 0 where invalid.
+    valid: (H, W) bool, pixels with depth.
+    source: where it came from ("file:<path>", later "dmcalib:<weights>").
+    intrinsics: the camera the depth belongs to (OpenCV pixels), when known.
+    """
+
+    depth: np.ndarray
+    valid: np.ndarray
+    source: str
+    intrinsics: Intrinsics | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def width(self) -> int:
+        return int(self.depth.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.depth.shape[0])
+
+    def points(self) -> np.ndarray:
+        """(N, 3) camera-frame points (OpenCV axes, metres) of the valid pixels, row-major."""
+        if self.intrinsics is None:
+            raise ValueError("DepthResult.points() needs intrinsics")
+        return (self.intrinsics.pixel_rays() * self.depth[..., None].astype(np.float64))[self.valid]
+
+    def to_json(self) -> dict[str, Any]:
+        d = self.depth[self.valid]
+        return {
+            "source": self.source,
+            "width": self.width,
+            "height": self.height,
+            "units": "metres",
+            "valid_fraction": float(self.valid.mean()),
+            "depth_min": float(d.min()) if d.size else None,
+            "depth_median": float(np.median(d)) if d.size else None,
+            "depth_max": float(d.max()) if d.size else None,
+            "intrinsics": self.intrinsics.to_dict() if self.intrinsics is not None else None,
+            **self.info,
+        }
+
+
+def _image_size(image) -> tuple[int, int]:
+    """(width, height) of a path, LoadedImage or array."""
+    from calib.image_io import LoadedImage, read_image
+
+    if isinstance(image, LoadedImage):
+        return image.width, image.height
+    if isinstance(image, (str, Path)):
+        loaded = read_image(image)
+        return loaded.width, loaded.height
+    arr = np.asarray(image)
+    if arr.ndim < 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError(f"image must be a path or an (H, W[, C]) array, got shape {arr.shape}")
+    return int(arr.shape[1]), int(arr.shape[0])
+
+
+def estimate(
+    image,
+    intrinsics: Intrinsics | None,
+    depth_file: str | Path | None = None,
+    weights: str | Path | None = None,
+    depth_scale: float | None = None,
+    **options: Any,
+) -> DepthResult:
+    """Metric depth for `image` (a path, LoadedImage or (H, W, 3) array).
+
+    depth_file: a depth map of the image's size (.npy/.npz metres, 16-bit PNG/TIFF with
+        `depth_scale` units per metre (default 1000), float TIFF, .pfm); see depth.io.read_depth.
+    weights: a directory with the DM-Calib depth model (not available in this version yet).
+    Exactly one of the two is needed. Raises ValueError (DepthReadError, DepthModelUnavailable)
+    with a one-line reason.
+    """
+    if options:
+        raise ValueError(f"unknown depth options: {sorted(options)}")
+    if depth_file is not None and weights is not None:
+        raise ValueError("pass either a depth file or depth-model weights, not both")
+    width, height = _image_size(image)
+    if intrinsics is not None and (intrinsics.width, intrinsics.height) != (width, height):
+        raise ValueError(
+            f"intrinsics are for {intrinsics.width}x{intrinsics.height} but the image is {width}x{height}"
+        )
+    if weights is not None:
+        raise DepthModelUnavailable(
+            f"the DM-Calib depth model is not available in this version yet (weights: {weights}); "
+            "pass a metric depth map with depth_file= / --depth FILE instead"
+        )
+    if depth_file is None:
+        raise ValueError(
+            "no depth source: pass depth_file= (--depth FILE: a .npy/.png/.pfm depth map of the image) "
+            "or weights= (--depth-weights DIR: the DM-Calib depth model)"
+        )
+    depth, valid = read_depth(depth_file, depth_scale=depth_scale, expected_size=(width, height))
+    info = {"depth_scale": depth_scale} if depth_scale is not None else {}
+    return DepthResult(depth, valid, f"file:{depth_file}", intrinsics, info)

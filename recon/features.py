@@ -1,0 +1,282 @@
+"""Local features, matching and calibrated two-view geometry (the front end of the geometric path).
+
+- `extract_features`: SIFT (OpenCV) with RootSIFT descriptors, keypoints in OpenCV pixels of the
+  image that was given (pixel centre of (u, v) at (u, v)).
+- `match_features`: nearest neighbours on the descriptors with Lowe's ratio test and a mutual
+  (cross) check, computed blockwise from one matrix product.
+- `estimate_two_view`: relative pose from the essential matrix with BOTH views' fixed intrinsics
+  (pycolmap LO-RANSAC on the tangent Sampson error, then non-linear refinement over the inliers),
+  with checks for too few inliers, pure rotation / degenerate baseline.
+
+Conventions: rotation R and unit translation t map camera-1 coordinates to camera 2
+(X_2 = R X_1 + t), OpenCV axes; `cam2_to_cam1` is the inverse as a 4x4.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class Features:
+    """SIFT keypoints and RootSIFT descriptors of one image.
+
+    keypoints: (N, 2) float64 OpenCV pixel coordinates in an image of `size` = (width, height).
+    descriptors: (N, 128) float32, L2-normalised RootSIFT.
+    scales: (N,) float32 keypoint sizes in pixels.
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    scales: np.ndarray
+    size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+    def to_json(self) -> dict[str, Any]:
+        return {"num_keypoints": len(self), "size": list(self.size)}
+
+
+def _to_gray_uint8(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim == 3:
+        image = image[..., 0] * 0.299 + image[..., 1] * 0.587 + image[..., 2] * 0.114
+    if image.dtype != np.uint8:
+        image = np.clip(np.round(image * 255.0), 0, 255).astype(np.uint8)
+    return image
+
+
+def extract_features(image: np.ndarray, max_features: int = 8000, mask: np.ndarray | None = None) -> Features:
+    """SIFT on an RGB float [0, 1] or gray image; returns the strongest `max_features` keypoints.
+
+    `mask` (H, W) bool limits detection (e.g. to the foreground of an object on black).
+    """
+    import cv2
+
+    gray = _to_gray_uint8(image)
+    h, w = gray.shape
+    sift = cv2.SIFT_create(nfeatures=int(max_features), contrastThreshold=0.02)
+    cv_mask = None if mask is None else (np.asarray(mask, dtype=np.uint8) * 255)
+    kps, desc = sift.detectAndCompute(gray, cv_mask)
+    if desc is None or len(kps) == 0:
+        return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0, np.float32), (w, h))
+    pts = np.array([kp.pt for kp in kps], dtype=np.float64)
+    scales = np.array([kp.size for kp in kps], dtype=np.float32)
+    # RootSIFT: L1-normalise, square root -> unit L2 norm.
+    desc = desc.astype(np.float32)
+    desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
+    desc = np.sqrt(desc)
+    # OpenCV's keypoint coordinates put pixel centres at integers already (no shift needed).
+    return Features(pts, desc, scales, (w, h))
+
+
+def match_features(
+    f1: Features, f2: Features, ratio: float = 0.8, mutual: bool = True, block: int = 2048
+) -> np.ndarray:
+    """(M, 2) int index pairs (into f1, f2) passing the ratio test (both directions when `mutual`)."""
+    d1, d2 = f1.descriptors, f2.descriptors
+    if len(d1) < 2 or len(d2) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    n1, n2 = len(d1), len(d2)
+    best12 = np.empty(n1, np.int64)
+    ok12 = np.empty(n1, bool)
+    # running top-2 over columns for the reverse direction
+    col_best = np.full(n2, -np.inf, np.float32)
+    col_second = np.full(n2, -np.inf, np.float32)
+    col_arg = np.zeros(n2, np.int64)
+    cols = np.arange(n2)
+    for start in range(0, n1, block):
+        sim = d1[start:start + block] @ d2.T  # cosine similarity of unit vectors
+        m = sim.shape[0]
+        rows = np.arange(m)
+        # row direction: best and second best (argmax twice is much faster than argpartition)
+        r_arg = np.argmax(sim, axis=1)
+        r_best = sim[rows, r_arg].copy()
+        sim[rows, r_arg] = -np.inf
+        r_second = sim.max(axis=1)
+        sim[rows, r_arg] = r_best
+        # column direction within this block
+        c_arg = np.argmax(sim, axis=0)
+        c_best = sim[c_arg, cols].copy()
+        if m > 1:
+            sim[c_arg, cols] = -np.inf
+            c_second = sim.max(axis=0)
+        else:
+            c_second = np.full(n2, -np.inf, np.float32)
+        dist_b = np.sqrt(np.maximum(2.0 - 2.0 * r_best, 0.0))
+        dist_s = np.sqrt(np.maximum(2.0 - 2.0 * r_second, 0.0))
+        best12[start:start + m] = r_arg
+        ok12[start:start + m] = dist_b < ratio * dist_s
+        new_best = c_best > col_best
+        col_second = np.where(new_best, np.maximum(col_best, c_second), np.maximum(col_second, c_best))
+        col_arg = np.where(new_best, c_arg + start, col_arg)
+        col_best = np.where(new_best, c_best, col_best)
+    idx1 = np.nonzero(ok12)[0]
+    idx2 = best12[idx1]
+    if mutual:
+        dist_b = np.sqrt(np.maximum(2.0 - 2.0 * col_best, 0.0))
+        dist_s = np.sqrt(np.maximum(2.0 - 2.0 * col_second, 0.0))
+        ok21 = dist_b < ratio * dist_s
+        keep = (col_arg[idx2] == idx1) & ok21[idx2]
+        idx1, idx2 = idx1[keep], idx2[keep]
+    return np.stack([idx1, idx2], axis=1).astype(np.int64)
+
+
+@dataclass
+class TwoViewGeometry:
+    """Calibrated relative pose of a view pair.
+
+    R, t: camera 1 -> camera 2 (X_2 = R X_1 + t), |t| = 1. `matches` are the inlier index pairs.
+    ok False means the pair is unusable; `reason` says why.
+    """
+
+    ok: bool
+    reason: str = ""
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    matches: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    num_matches: int = 0
+    num_inliers: int = 0
+    median_tri_angle_deg: float = 0.0
+    median_error_px: float = float("nan")
+
+    @property
+    def cam2_to_cam1(self) -> np.ndarray:
+        """4x4 pose of camera 2 in camera 1's frame (unit baseline)."""
+        T = np.eye(4)
+        T[:3, :3] = self.R.T
+        T[:3, 3] = -self.R.T @ self.t
+        return T
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "ok": self.ok,
+            "reason": self.reason,
+            "num_matches": self.num_matches,
+            "num_inliers": self.num_inliers,
+            "median_tri_angle_deg": self.median_tri_angle_deg,
+            "median_error_px": self.median_error_px,
+        }
+
+
+def _rays(intr: Intrinsics, pts: np.ndarray) -> np.ndarray:
+    x = (pts[:, 0] - intr.cx) / intr.fx
+    y = (pts[:, 1] - intr.cy) / intr.fy
+    r = np.stack([x, y, np.ones_like(x)], axis=1)
+    return r / np.linalg.norm(r, axis=1, keepdims=True)
+
+
+def triangulate_rays(r1: np.ndarray, r2: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mid-point triangulation of unit rays (camera 1 frame) -> (points in camera 1, angle in degrees)."""
+    c2 = -R.T @ t  # centre of camera 2 in frame 1
+    d2 = r2 @ R  # ray 2 directions in frame 1 (R^T r2)
+    # solve s1 r1 - s2 d2 = c2 in least squares for each point
+    a = np.einsum("ij,ij->i", r1, r1)
+    b = np.einsum("ij,ij->i", r1, d2)
+    c = np.einsum("ij,ij->i", d2, d2)
+    d = r1 @ c2
+    e = d2 @ c2
+    den = a * c - b * b
+    den = np.where(np.abs(den) < 1e-12, 1e-12, den)
+    s1 = (d * c - b * e) / den
+    s2 = (b * d - a * e) / den
+    X = 0.5 * (s1[:, None] * r1 + (c2 + s2[:, None] * d2))
+    cosang = np.clip(np.einsum("ij,ij->i", r1, d2), -1.0, 1.0)
+    ang = np.degrees(np.arccos(cosang))
+    valid = (s1 > 0) & (s2 > 0)
+    ang = np.where(valid, ang, 0.0)
+    return X, ang
+
+
+def _reproj_error(intr1: Intrinsics, intr2: Intrinsics, p1, p2, X1, R, t) -> np.ndarray:
+    X2 = X1 @ R.T + t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e1 = np.linalg.norm(intr1.project(X1) - p1, axis=1)
+        e2 = np.linalg.norm(intr2.project(X2) - p2, axis=1)
+    err = np.maximum(e1, e2)
+    return np.where((X1[:, 2] > 0) & (X2[:, 2] > 0), err, np.inf)
+
+
+def estimate_two_view(
+    f1: Features,
+    f2: Features,
+    intr1: Intrinsics,
+    intr2: Intrinsics,
+    matches: np.ndarray,
+    max_error_px: float = 1.5,
+    min_inliers: int = 30,
+    min_tri_angle_deg: float = 1.0,
+    seed: int = 0,
+) -> TwoViewGeometry:
+    """Relative pose with both views' intrinsics held fixed; drops degenerate pairs with a reason.
+
+    `max_error_px` is the RANSAC threshold in pixels (tangent Sampson error); intrinsics must be at
+    the resolution of the features.
+    """
+    import pycolmap
+
+    n = int(len(matches))
+    if n < min_inliers:
+        return TwoViewGeometry(False, f"too few matches ({n} < {min_inliers})", num_matches=n)
+    p1 = f1.keypoints[matches[:, 0]]
+    p2 = f2.keypoints[matches[:, 1]]
+    cam1 = intr1.to_pycolmap()
+    cam2 = intr2.to_pycolmap()
+    q1 = p1 + COLMAP_PIXEL_OFFSET
+    q2 = p2 + COLMAP_PIXEL_OFFSET
+    ropts = pycolmap.RANSACOptions()
+    ropts.max_error = float(max_error_px)
+    ropts.confidence = 0.9999
+    ropts.min_num_trials = 200
+    ropts.max_num_trials = 20000
+    ropts.random_seed = int(seed)
+    try:
+        res = pycolmap.estimate_relative_pose(cam1, q1, cam2, q2, ropts)
+    except Exception as exc:  # noqa: BLE001 - pycolmap raises plain RuntimeError on degenerate input
+        return TwoViewGeometry(False, f"relative pose estimation failed ({exc})", num_matches=n)
+    if res is None:
+        return TwoViewGeometry(False, "no essential matrix found", num_matches=n)
+    mask = np.asarray(res["inlier_mask"], dtype=bool).reshape(-1)
+    pose = res["cam2_from_cam1"]
+    if int(mask.sum()) >= 8:
+        try:
+            refined = pycolmap.refine_relative_pose(pose, cam1, q1, cam2, q2, mask)
+            if refined is not None and "cam2_from_cam1" in refined:
+                pose = refined["cam2_from_cam1"]
+        except Exception as exc:  # noqa: BLE001
+            logger.debug("relative pose refinement failed: %s", exc)
+    M = pose.matrix()
+    R, t = np.asarray(M[:, :3], float), np.asarray(M[:, 3], float)
+    nt = float(np.linalg.norm(t))
+    if nt < 1e-12:
+        return TwoViewGeometry(False, "zero baseline", num_matches=n)
+    t = t / nt
+    # Inliers by reprojection of triangulated points, cheirality, then degeneracy checks.
+    r1, r2 = _rays(intr1, p1), _rays(intr2, p2)
+    X, ang = triangulate_rays(r1, r2, R, t)
+    err = _reproj_error(intr1, intr2, p1, p2, X, R, t)
+    inl = mask & (err < 2.0 * max_error_px)
+    ninl = int(inl.sum())
+    if ninl < min_inliers:
+        return TwoViewGeometry(False, f"too few inliers ({ninl} < {min_inliers})", R=R, t=t, num_matches=n,
+                               num_inliers=ninl)
+    med_ang = float(np.median(ang[inl]))
+    med_err = float(np.median(err[inl]))
+    if med_ang < min_tri_angle_deg:
+        # homography check distinguishes pure rotation from a small baseline
+        return TwoViewGeometry(
+            False,
+            f"degenerate baseline (median triangulation angle {med_ang:.2f} deg < {min_tri_angle_deg}; "
+            "pure rotation or too little camera motion)",
+            R=R, t=t, num_matches=n, num_inliers=ninl, median_tri_angle_deg=med_ang, median_error_px=med_err,
+        )
+    return TwoViewGeometry(True, "", R, t, matches[inl], n, ninl, med_ang, med_err)

@@ -1,0 +1,432 @@
+"""Final pose refinement: bundle adjustment over the SIFT tracks with the intrinsics held FIXED.
+
+The global alignment of dense pointmaps gives good but not tight poses (dense disparities are
+noisy at depth edges). This step takes the aligned poses as initialisation, builds feature tracks
+from the inlier matches of every verified pair, triangulates them, and runs pycolmap's bundle
+adjustment (Ceres, Cauchy loss) over poses and points only: focal lengths and principal points are
+constant, exactly as given. Outlier observations are removed between rounds.
+
+Poses are camera-to-world 4x4 (OpenCV axes) in and out; pixels are OpenCV pixels at the
+resolution of the features (the working resolution).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
+from recon.features import Features, TwoViewGeometry
+
+logger = logging.getLogger(__name__)
+
+
+def build_tracks(
+    n_views: int, geometries: Mapping[tuple[int, int], TwoViewGeometry], views: Sequence[int] | None = None
+) -> list[np.ndarray]:
+    """Union-find over the inlier matches of the usable pairs -> tracks as (L, 2) int arrays of
+    (view, keypoint index). Tracks that see one view twice (inconsistent matches) are dropped.
+    `views` restricts to a subset of view indices."""
+    allowed = set(range(n_views) if views is None else views)
+    parent: dict[tuple[int, int], tuple[int, int]] = {}
+
+    def find(x):
+        root = x
+        while parent.get(root, root) != root:
+            root = parent[root]
+        while parent.get(x, x) != root:
+            parent[x], x = root, parent[x]
+        return root
+
+    for (a, b), geo in geometries.items():
+        if not geo.ok or a not in allowed or b not in allowed:
+            continue
+        for ka, kb in geo.matches:
+            na, nb = (a, int(ka)), (b, int(kb))
+            parent.setdefault(na, na)
+            parent.setdefault(nb, nb)
+            ra, rb = find(na), find(nb)
+            if ra != rb:
+                parent[rb] = ra
+    groups: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for node in parent:
+        groups.setdefault(find(node), []).append(node)
+    tracks = []
+    for members in groups.values():
+        vs = [m[0] for m in members]
+        if len(members) >= 2 and len(set(vs)) == len(vs):
+            tracks.append(np.array(sorted(members), dtype=np.int64))
+    return tracks
+
+
+def _world_to_cam(c2w: np.ndarray) -> np.ndarray:
+    T = np.linalg.inv(c2w)
+    return T[:3, :4]
+
+
+def triangulate_tracks(
+    tracks: Sequence[np.ndarray],
+    features: Sequence[Features],
+    intrinsics: Sequence[Intrinsics],
+    cam_to_world: Sequence[np.ndarray],
+    max_error_px: float = 4.0,
+    min_angle_deg: float = 1.0,
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Linear (DLT) triangulation of each track in normalised coordinates, then removal of
+    observations whose reprojection error exceeds `max_error_px` (and re-triangulation).
+    Returns (kept tracks, (T, 3) world points); tracks whose rays meet under less than
+    `min_angle_deg` or that end with < 2 observations are dropped."""
+    P = [_world_to_cam(T) for T in cam_to_world]
+    centres = np.array([np.asarray(T)[:3, 3] for T in cam_to_world])
+    kept_tracks: list[np.ndarray] = []
+    kept_points: list[np.ndarray] = []
+    work = list(tracks)
+    for _ in range(2):
+        by_len: dict[int, list[np.ndarray]] = {}
+        for tr in work:
+            by_len.setdefault(len(tr), []).append(tr)
+        retry: list[np.ndarray] = []
+        for L, group in by_len.items():
+            arr = np.stack(group)  # (n, L, 2)
+            n = arr.shape[0]
+            A = np.zeros((n, 2 * L, 4))
+            uv = np.zeros((n, L, 2))
+            for o in range(L):
+                views = arr[:, o, 0]
+                kps = arr[:, o, 1]
+                for v in np.unique(views):
+                    sel = views == v
+                    pts = features[v].keypoints[kps[sel]]
+                    uv[sel, o] = pts
+                    K = intrinsics[v]
+                    x = (pts[:, 0] - K.cx) / K.fx
+                    y = (pts[:, 1] - K.cy) / K.fy
+                    Pv = P[v]
+                    A[sel, 2 * o] = x[:, None] * Pv[2] - Pv[0]
+                    A[sel, 2 * o + 1] = y[:, None] * Pv[2] - Pv[1]
+            _, _, Vt = np.linalg.svd(A)
+            Xh = Vt[:, -1]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                X = Xh[:, :3] / Xh[:, 3:4]
+            err = np.full((n, L), np.inf)
+            for o in range(L):
+                views = arr[:, o, 0]
+                for v in np.unique(views):
+                    sel = views == v
+                    Xc = X[sel] @ P[v][:, :3].T + P[v][:, 3]
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        proj = intrinsics[v].project(Xc)
+                        e = np.linalg.norm(proj - uv[sel, o], axis=1)
+                    err[sel, o] = np.where((Xc[:, 2] > 0) & np.isfinite(e), e, np.inf)
+            good_obs = err < max_error_px
+            for t in range(n):
+                g = good_obs[t]
+                if g.all():
+                    rays = X[t] - centres[arr[t, :, 0]]
+                    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+                    cos = rays @ rays.T
+                    if np.degrees(np.arccos(np.clip(cos.min(), -1, 1))) >= min_angle_deg:
+                        kept_tracks.append(arr[t])
+                        kept_points.append(X[t])
+                elif g.sum() >= 2:
+                    retry.append(arr[t][g])
+        work = retry
+        if not work:
+            break
+    pts = np.array(kept_points).reshape(-1, 3)
+    return kept_tracks, pts
+
+
+@dataclass
+class RefineResult:
+    """Outcome of `refine_poses`. cam_to_world: refined 4x4 per view (input order); points: (N, 3)
+    world points of the surviving tracks; tracks: their (view, keypoint) observations;
+    errors in working-resolution pixels."""
+
+    cam_to_world: list[np.ndarray]
+    points: np.ndarray
+    tracks: list[np.ndarray]
+    initial_error_px: float = float("nan")
+    final_error_px: float = float("nan")
+    num_observations: int = 0
+    per_view_observations: list[int] = field(default_factory=list)
+    rounds: list[dict[str, Any]] = field(default_factory=list)
+    ok: bool = True
+    message: str = ""
+    intrinsics: list[Intrinsics] | None = None  # refined intrinsics (only with refine_focal)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "ok": self.ok,
+            "message": self.message,
+            "num_points": int(len(self.points)),
+            "num_observations": self.num_observations,
+            "per_view_observations": self.per_view_observations,
+            "initial_mean_reprojection_error_px": self.initial_error_px,
+            "final_mean_reprojection_error_px": self.final_error_px,
+            "rounds": self.rounds,
+            "intrinsics": ("focal lengths refined, principal points fixed" if self.intrinsics is not None
+                           else "fixed (focal lengths and principal points not refined)"),
+        }
+
+
+def _reprojection_errors(tracks, points, features, intrinsics, cam_to_world) -> list[np.ndarray]:
+    """Per track, the reprojection error (px) of each observation (inf behind the camera)."""
+    if not len(tracks):
+        return []
+    P = [_world_to_cam(T) for T in cam_to_world]
+    lens = np.array([len(t) for t in tracks])
+    flat = np.concatenate(tracks)
+    X = np.asarray(points)[np.repeat(np.arange(len(tracks)), lens)]
+    err = np.full(len(flat), np.inf)
+    for v in np.unique(flat[:, 0]):
+        sel = flat[:, 0] == v
+        Xc = X[sel] @ P[v][:, :3].T + P[v][:, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.linalg.norm(intrinsics[v].project(Xc) - features[v].keypoints[flat[sel, 1]], axis=1)
+        err[sel] = np.where((Xc[:, 2] > 0) & np.isfinite(e), e, np.inf)
+    return np.split(err, np.cumsum(lens)[:-1])
+
+
+def quiet_pycolmap(level: int = 2) -> None:
+    """Silence pycolmap's glog output below `level` (2 = errors only)."""
+    try:
+        import pycolmap
+
+        pycolmap.logging.minloglevel = int(level)
+    except (ImportError, AttributeError):  # pragma: no cover - older pycolmap
+        pass
+
+
+def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scale_px, max_iterations,
+                   refine_focal=False, num_threads=1):
+    import pycolmap
+
+    from recon.colmap import c2w_from_rigid, rigid_from_c2w
+
+    rec = pycolmap.Reconstruction()
+    used_views = sorted({int(v) for tr in tracks for v in tr[:, 0]})
+    for v in used_views:
+        rec.add_camera_with_trivial_rig(intrinsics[v].to_pycolmap(camera_id=v + 1))
+        kp = features[v].keypoints + COLMAP_PIXEL_OFFSET
+        image = pycolmap.Image(name=f"view{v}", keypoints=kp.astype(np.float64), camera_id=v + 1, image_id=v + 1)
+        rec.add_image_with_trivial_frame(image, rigid_from_c2w(cam_to_world[v]))
+    point_ids = []
+    for tr, X in zip(tracks, points):
+        track = pycolmap.Track([pycolmap.TrackElement(int(v) + 1, int(k)) for v, k in tr])
+        point_ids.append(rec.add_point3D(np.asarray(X, np.float64), track, np.zeros(3, np.uint8)))
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = bool(refine_focal)
+    opts.refine_principal_point = False
+    opts.refine_extra_params = False
+    opts.print_summary = False
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    opts.ceres.loss_function_scale = float(loss_scale_px)
+    opts.ceres.solver_options.max_num_iterations = int(max_iterations)
+    opts.ceres.solver_options.function_tolerance = 1e-8
+    opts.ceres.solver_options.num_threads = int(num_threads)
+    config = pycolmap.BundleAdjustmentConfig()
+    for v in used_views:
+        config.add_image(v + 1)
+        if not refine_focal:
+            config.set_constant_cam_intrinsics(v + 1)
+    for pid in point_ids:
+        config.add_variable_point(pid)
+    if len(used_views) >= 2:
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    adjuster = pycolmap.create_default_bundle_adjuster(opts, config, rec)
+    summary = adjuster.solve()
+    new_c2w = [np.array(T, dtype=np.float64) for T in cam_to_world]
+    for v in used_views:
+        image = rec.image(v + 1)
+        cfw = image.cam_from_world
+        new_c2w[v] = c2w_from_rigid(cfw() if callable(cfw) else cfw)
+    new_points = np.array([rec.point3D(pid).xyz for pid in point_ids]).reshape(-1, 3)
+    new_intr = list(intrinsics)
+    if refine_focal:
+        for v in used_views:
+            new_intr[v] = Intrinsics.from_pycolmap(rec.camera(v + 1))
+    return new_c2w, new_points, summary, new_intr
+
+
+def refine_poses(
+    cam_to_world: Sequence[np.ndarray],
+    intrinsics: Sequence[Intrinsics],
+    features: Sequence[Features],
+    geometries: Mapping[tuple[int, int], TwoViewGeometry],
+    views: Sequence[int] | None = None,
+    init_max_error_px: float = 8.0,
+    final_max_error_px: float = 2.0,
+    rounds: int = 3,
+    max_iterations: int = 100,
+    refine_focal: bool = False,
+) -> RefineResult:
+    """Bundle adjustment with fixed intrinsics over the tracks of the verified pairs.
+
+    cam_to_world: initial poses (from the global alignment), one per view in the features' order;
+    intrinsics: at the features' resolution; views: the indices to refine (others are kept as
+    they are and get no observations). Observation thresholds shrink from `init_max_error_px`
+    to `final_max_error_px` over the rounds. `refine_focal` frees the focal lengths (the "no
+    intrinsic cue" setting); principal points always stay fixed.
+    """
+    quiet_pycolmap()
+    intrinsics = list(intrinsics)
+    n = len(cam_to_world)
+    c2w = [np.asarray(T, dtype=np.float64) for T in cam_to_world]
+    tracks = build_tracks(n, geometries, views)
+    if not tracks:
+        return RefineResult(c2w, np.zeros((0, 3)), [], ok=False, message="no feature tracks")
+    # first pass without a threshold tells how far off the initial poses are
+    _, pts0 = triangulate_tracks(tracks, features, intrinsics, c2w, max_error_px=np.inf, min_angle_deg=0.0)
+    e0 = np.concatenate(_reprojection_errors(tracks, pts0, features, intrinsics, c2w)) if len(pts0) == len(tracks) \
+        else np.array([init_max_error_px])
+    e0 = e0[np.isfinite(e0)]
+    side = max(max(k.width, k.height) for k in intrinsics)
+    start = float(np.clip(3.0 * np.median(e0) if e0.size else init_max_error_px, init_max_error_px, 0.05 * side))
+    thresholds = np.geomspace(start, final_max_error_px, max(2, rounds))
+    tracks, points = triangulate_tracks(tracks, features, intrinsics, c2w, max_error_px=thresholds[0])
+    if len(tracks) < 10:
+        return RefineResult(c2w, points, tracks, ok=False,
+                            message=f"too few consistent tracks to refine ({len(tracks)})")
+    errs = _reprojection_errors(tracks, points, features, intrinsics, c2w)
+    initial = float(np.mean(np.concatenate(errs)))
+    log: list[dict[str, Any]] = []
+    for r, thr in enumerate(thresholds):
+        c2w_new, points_new, summary, intrinsics = _bundle_adjust(
+            tracks, points, features, intrinsics, c2w, 1.0, max_iterations, refine_focal)
+        errs = _reprojection_errors(tracks, points_new, features, intrinsics, c2w_new)
+        c2w, points = c2w_new, points_new
+        # drop bad observations; re-triangulate tracks that lost some
+        next_thr = thresholds[min(r + 1, len(thresholds) - 1)]
+        keep_tracks, keep_points, redo = [], [], []
+        for tr, X, e in zip(tracks, points, errs):
+            good = e < next_thr
+            if good.all():
+                keep_tracks.append(tr)
+                keep_points.append(X)
+            elif good.sum() >= 2:
+                redo.append(tr[good])
+        if redo:
+            t2, p2 = triangulate_tracks(redo, features, intrinsics, c2w, max_error_px=next_thr)
+            keep_tracks += t2
+            keep_points += list(p2)
+        all_err = np.concatenate(errs)
+        log.append({
+            "round": r + 1,
+            "num_points": len(tracks),
+            "mean_error_px": float(np.mean(all_err[np.isfinite(all_err)])),
+            "median_error_px": float(np.median(all_err[np.isfinite(all_err)])),
+            "termination": str(getattr(summary, "termination_type", "")),
+        })
+        tracks, points = keep_tracks, np.array(keep_points).reshape(-1, 3)
+        if len(tracks) < 10:
+            break
+    errs = _reprojection_errors(tracks, points, features, intrinsics, c2w)
+    flat = np.concatenate(errs) if errs else np.zeros(0)
+    per_view = [0] * n
+    for tr in tracks:
+        for v in tr[:, 0]:
+            per_view[int(v)] += 1
+    return RefineResult(
+        c2w, points, tracks, initial, float(np.mean(flat)) if flat.size else float("nan"),
+        int(flat.size), per_view, log, intrinsics=intrinsics if refine_focal else None,
+    )
+
+
+def depth_scale_corrections(
+    depths: Sequence[np.ndarray],
+    depth_intrinsics: Sequence[Intrinsics],
+    result: RefineResult,
+    features: Sequence[Features],
+    feature_intrinsics: Sequence[Intrinsics],
+) -> list[float]:
+    """Per-view factor s_k making view k's dense depth agree with the refined sparse points:
+    s_k = median(z_refined / z_dense) over view k's track observations (1.0 where < 10 samples)."""
+    scales = []
+    by_view: dict[int, list[tuple[int, np.ndarray]]] = {}
+    for tr, X in zip(result.tracks, result.points):
+        for v, k in tr:
+            by_view.setdefault(int(v), []).append((int(k), X))
+    for v, depth in enumerate(depths):
+        obs = by_view.get(v, [])
+        if len(obs) < 10 or depth is None:
+            scales.append(1.0)
+            continue
+        kps = features[v].keypoints[[k for k, _ in obs]]
+        Xw = np.array([X for _, X in obs])
+        P = _world_to_cam(result.cam_to_world[v])
+        z = Xw @ P[2, :3] + P[2, 3]
+        fi, di = feature_intrinsics[v], depth_intrinsics[v]
+        sx, sy = di.width / fi.width, di.height / fi.height
+        u = np.clip(np.round((kps[:, 0] + 0.5) * sx - 0.5).astype(int), 0, di.width - 1)
+        w = np.clip(np.round((kps[:, 1] + 0.5) * sy - 0.5).astype(int), 0, di.height - 1)
+        zd = depth[w, u]
+        ok = (zd > 0) & (z > 0) & np.isfinite(zd)
+        scales.append(float(np.median(z[ok] / zd[ok])) if ok.sum() >= 10 else 1.0)
+    return scales
+
+
+# --------------------------------------------------------------------------------------------
+# dense cloud after alignment / refinement
+# --------------------------------------------------------------------------------------------
+def fused_point_cloud(
+    scene,
+    images: Sequence[np.ndarray] | None = None,
+    rel_tol: float = 0.02,
+    min_support: int = 1,
+    max_points: int | None = 2_000_000,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Confidence-filtered, multi-view-consistent world points of a Scene.
+
+    A pixel of view k is kept when it is in `scene.masks[k]` and, projected into at least
+    `min_support` other views, lands on a pixel whose depth agrees within `rel_tol` (relative);
+    with a single view only the mask applies. images: per view (H, W, 3) float [0, 1] at the
+    scene resolution for colours. Returns (points (N, 3), colors (N, 3) uint8, source (N, 3) int
+    rows of (view, v, u))."""
+    n = len(scene.view_names)
+    pts_all, col_all, src_all = [], [], []
+    c2w = [np.asarray(T) for T in scene.cam_to_world]
+    w2c = [np.linalg.inv(T) for T in c2w]
+    for k in range(n):
+        mask = np.asarray(scene.masks[k], bool) & (scene.depth[k] > 0)
+        if not mask.any():
+            continue
+        vv, uu = np.nonzero(mask)
+        P = scene.points_world(k)[vv, uu]
+        support = np.zeros(len(P), np.int32)
+        for m in range(n):
+            if m == k:
+                continue
+            cam = scene.intrinsics[m]
+            Pc = P @ w2c[m][:3, :3].T + w2c[m][:3, 3]
+            z = Pc[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv = cam.project(Pc)
+            ui = np.round(uv[:, 0]).astype(np.int64, copy=False) if len(uv) else np.zeros(0, np.int64)
+            vi = np.round(uv[:, 1]).astype(np.int64, copy=False) if len(uv) else np.zeros(0, np.int64)
+            inside = (z > 0) & (ui >= 0) & (vi >= 0) & (ui < cam.width) & (vi < cam.height)
+            dm = np.zeros(len(P))
+            dm[inside] = scene.depth[m][vi[inside], ui[inside]]
+            ok = inside & (dm > 0) & (np.abs(z - dm) <= rel_tol * dm)
+            support += ok
+        keep = support >= min_support if n > 1 else np.ones(len(P), bool)
+        pts_all.append(P[keep])
+        if images is not None:
+            col_all.append(np.clip(np.round(np.asarray(images[k])[vv[keep], uu[keep]] * 255), 0, 255).astype(np.uint8))
+        else:
+            col_all.append(np.full((int(keep.sum()), 3), 200, np.uint8))
+        src_all.append(np.stack([np.full(int(keep.sum()), k), vv[keep], uu[keep]], 1))
+    if not pts_all:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.int64)
+    pts = np.concatenate(pts_all)
+    cols = np.concatenate(col_all)
+    src = np.concatenate(src_all)
+    if max_points is not None and len(pts) > max_points:
+        sel = np.random.default_rng(seed).choice(len(pts), max_points, replace=False)
+        sel.sort()
+        pts, cols, src = pts[sel], cols[sel], src[sel]
+    return pts, cols, src

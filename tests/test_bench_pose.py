@@ -1,0 +1,123 @@
+"""bench_pose_error / bench_relative_distance: protocol helpers, a small run on a synthetic scene,
+and (slow) the issue's accuracy targets on the real datasets."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pipelines import bench_pose_error as bpe
+from pipelines import bench_relative_distance as brd
+from tests.recon_synthetic import write_scene
+
+
+def test_select_views():
+    assert bpe.select_views(8, None, None, 3) == list(range(8))
+    assert bpe.select_views(8, 3, None, 0) == [0, 1, 2]
+    assert bpe.select_views(8, 3, None, 7) == [1, 2, 3]  # seed 7 mod 6
+    assert bpe.select_views(8, 2, 5, 0) == [5, 6]
+    with pytest.raises(Exception, match="runs past"):
+        bpe.select_views(8, 4, 6, 0)
+
+
+def test_summary_and_table():
+    recs = [
+        {"dataset": "d", "row": "ours-gt", "n_views": 4, "registered": 4, "ok": True, "seconds": 1.0,
+         "max_rel_rot_deg": 0.2, "mean_rel_rot_deg": 0.1, "max_centre_err_pct": 0.5, "mean_centre_err_pct": 0.3},
+        {"dataset": "d", "row": "ours-gt", "n_views": 4, "registered": 4, "ok": True, "seconds": 3.0,
+         "max_rel_rot_deg": 0.4, "mean_rel_rot_deg": 0.3, "max_centre_err_pct": 0.1, "mean_centre_err_pct": 0.1},
+        {"dataset": "d", "row": "pycolmap", "n_views": 4, "registered": 0, "ok": False, "seconds": 2.0},
+    ]
+    rows = bpe.summarise(recs)
+    ours = next(r for r in rows if r["row"] == "ours-gt")
+    assert ours["max_rel_rot_deg"] == 0.4 and ours["mean_rel_rot_deg"] == pytest.approx(0.2)
+    assert ours["max_centre_err_pct"] == 0.5 and ours["no_model"] == 0 and ours["seconds_mean"] == 2.0
+    peer = next(r for r in rows if r["row"] == "pycolmap")
+    assert peer["no_model"] == 1 and np.isnan(peer["max_rel_rot_deg"])
+    table = bpe.markdown_table(rows, "### t")
+    assert "| d | ours (GT K) | 2 | 0 | 4/4 | 0.400 |" in table
+    assert "| d | pycolmap incremental SfM | 1 | 1 | 0/4 | - |" in table
+
+
+def test_triangulate_with_exact_cameras():
+    from calib.camera import Intrinsics
+    from tests.recon_synthetic import look_at
+
+    cams = [Intrinsics.centred(300, 320, 240), Intrinsics(250, 251, 150, 120, 320, 240)]
+    poses = [look_at([0, 0, 0], [0, 0, 5]), look_at([0.5, 0.1, 0], [0, 0, 5])]
+    X = np.array([[0.1, -0.2, 4.0], [0.5, 0.3, 6.0]])
+    obs = []
+    for p in X:
+        ob = []
+        for k, (c, T) in enumerate(zip(cams, poses)):
+            Pc = np.linalg.inv(T)[:3, :3] @ p + np.linalg.inv(T)[:3, 3]
+            ob.append((k, *c.project(Pc[None])[0]))
+        obs.append(ob)
+    obs.append(obs[0][:1])  # a single observation cannot be triangulated
+    got = brd.triangulate_with(obs, cams, poses)
+    assert np.allclose(got[:2], X, atol=1e-9) and np.isnan(got[2]).all()
+
+
+def test_bench_runs_on_a_synthetic_scene(tmp_path, capsys):
+    scene = write_scene(tmp_path / "syn", n=4, width=320, height=240)
+    out = tmp_path / "bench.json"
+    rc = bpe.main([str(scene), "--methods", "ours-gt,pycolmap-gt", "--zoom", "centre", "--zmax", "1.6",
+                   "--json", str(out), "-q"])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "ours (GT K)" in table and "pycolmap (GT K fixed)" in table
+    doc = json.loads(out.read_text())
+    ours = next(r for r in doc["runs"] if r["row"] == "ours-gt")
+    assert ours["registered"] == 4
+    assert ours["max_rel_rot_deg"] < 0.5 and ours["max_centre_err_pct"] < 1.0
+    # the zoomed views' exact intrinsics were used as given
+    assert all(s.startswith("given") for s in ours["sources"].values())
+
+
+# --------------------------------------------------------------------------------------------
+# the issue's accuracy targets on real data (slow; run with -m slow)
+# --------------------------------------------------------------------------------------------
+def _bench(argv, tmp_path):
+    out = tmp_path / "b.json"
+    assert bpe.main(argv + ["--json", str(out), "-q"]) == 0
+    return json.loads(out.read_text())
+
+
+@pytest.mark.slow
+def test_target_herzjesu_8_views_gt_intrinsics(shared_datasets, tmp_path):
+    doc = _bench(["herzjesu", "--methods", "ours-gt"], tmp_path)
+    r = doc["runs"][0]
+    assert r["registered"] == 8
+    assert r["max_rel_rot_deg"] <= 0.5 and r["max_centre_err_pct"] <= 1.0
+
+
+@pytest.mark.slow
+def test_target_zoomed_4_views_true_intrinsics(shared_datasets, tmp_path):
+    for zoom in ("centre", "random"):
+        doc = _bench(["herzjesu", "--views", "4", "--zoom", zoom, "--methods", "ours-gt", "--seeds", "0,1"], tmp_path)
+        for r in doc["runs"]:
+            assert r["registered"] == 4
+            assert r["max_rel_rot_deg"] <= 0.5 and r["max_centre_err_pct"] <= 1.0
+
+
+@pytest.mark.slow
+def test_target_temple_16_views(shared_datasets, tmp_path):
+    doc = _bench(["temple", "--methods", "ours-gt", "--max-side", "640"], tmp_path)
+    r = doc["runs"][0]
+    assert r["registered"] == 16
+    assert r["max_rel_rot_deg"] <= 2.0
+
+
+@pytest.mark.slow
+def test_target_sparse_regime_own_intrinsics(shared_datasets, tmp_path):
+    pytest.importorskip("calib.auto")
+    for n, centre_limit in ((2, None), (3, 3.0)):
+        doc = _bench(["herzjesu", "--views", str(n), "--zoom", "centre", "--methods", "ours-calib",
+                      "--seeds", "0,1,2,3"], tmp_path)
+        for r in doc["runs"]:
+            assert r["registered"] == n
+            assert r["max_rel_rot_deg"] <= 2.0
+            if centre_limit is not None:
+                assert r["max_centre_err_pct"] <= centre_limit

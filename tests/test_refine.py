@@ -1,0 +1,107 @@
+"""recon.refine: tracks, triangulation, fixed-intrinsics bundle adjustment, dense-cloud fusion."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from calib.camera import Intrinsics
+from recon.features import Features, TwoViewGeometry
+from recon.metrics import pose_error_report
+from recon.refine import build_tracks, fused_point_cloud, refine_poses, triangulate_tracks
+from recon.scene import Scene
+from tests.recon_synthetic import look_at
+
+
+def _synthetic(n_views=4, n_points=400, noise_px=0.2, seed=0):
+    """Exact cameras with different intrinsics observing random points; features = projections."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 7], (n_points, 3))
+    cams, poses, feats = [], [], []
+    for k in range(n_views):
+        f = 280.0 + 40 * k
+        cam = Intrinsics(f, f * 1.01, 159.5 + 4 * k, 119.5 - 3 * k, 320, 240)
+        T = look_at([-0.9 + 0.6 * k, 0.1 * k, 0.2 * k], [0, 0, 5.5])
+        Pc = (X - T[:3, 3]) @ T[:3, :3]
+        uv = cam.project(Pc) + rng.normal(0, noise_px, (n_points, 2))
+        cams.append(cam)
+        poses.append(T)
+        feats.append(Features(uv, np.zeros((n_points, 128), np.float32), np.ones(n_points, np.float32), (320, 240)))
+    geos = {}
+    idx = np.arange(n_points)
+    for a in range(n_views):
+        for b in range(a + 1, n_views):
+            m = np.stack([idx, idx], 1)
+            m = m[rng.random(n_points) < 0.8]  # each pair sees most points
+            geos[(a, b)] = TwoViewGeometry(True, matches=m, num_matches=len(m), num_inliers=len(m))
+    return X, cams, poses, feats, geos
+
+
+def test_build_tracks_merges_pairs_and_drops_conflicts():
+    m = lambda *pairs: np.array(pairs, dtype=np.int64)  # noqa: E731
+    geos = {
+        (0, 1): TwoViewGeometry(True, matches=m((0, 0), (1, 1))),
+        (1, 2): TwoViewGeometry(True, matches=m((0, 5), (1, 6))),
+        (0, 2): TwoViewGeometry(True, matches=m((1, 7))),  # 0:1-1:1-2:6 and 0:1-2:7 -> view 2 twice
+        (2, 3): TwoViewGeometry(False, matches=m((5, 9))),  # unusable pair ignored
+    }
+    tracks = build_tracks(4, geos)
+    as_sets = [set(map(tuple, t.tolist())) for t in tracks]
+    assert {(0, 0), (1, 0), (2, 5)} in as_sets
+    assert all((3, 9) not in s for s in as_sets)
+    assert not any((2, 7) in s for s in as_sets)  # the conflicting track was dropped
+
+
+def test_triangulation_is_exact_without_noise():
+    X, cams, poses, feats, geos = _synthetic(noise_px=0.0)
+    tracks = build_tracks(len(cams), geos)
+    kept, pts = triangulate_tracks(tracks, feats, cams, poses, max_error_px=1e-3)
+    assert len(kept) > 0.95 * len(tracks)
+    ids = np.array([t[0, 1] for t in kept])
+    assert np.abs(pts - X[ids]).max() < 1e-6
+
+
+def test_refinement_recovers_poses_with_fixed_intrinsics():
+    X, cams, poses, feats, geos = _synthetic(noise_px=0.2)
+    rng = np.random.default_rng(1)
+    init = []
+    for T in poses:
+        T = T.copy()
+        T[:3, :3] = Rotation.from_rotvec(rng.normal(0, np.radians(1.5), 3)).as_matrix() @ T[:3, :3]
+        T[:3, 3] += rng.normal(0, 0.05, 3)
+        init.append(T)
+    before = pose_error_report(init, poses)
+    res = refine_poses(init, cams, feats, geos)
+    assert res.ok
+    after = pose_error_report(res.cam_to_world, poses)
+    assert before.max_rel_rot_deg > 1.0
+    assert after.max_rel_rot_deg < 0.05
+    assert after.max_centre_err_pct < 0.2
+    assert res.final_error_px < 0.35  # ~ noise level (0.2 px per axis)
+    assert res.to_json()["intrinsics"].startswith("fixed")
+    assert min(res.per_view_observations) > 200
+
+
+def test_refinement_reports_too_few_tracks():
+    X, cams, poses, feats, geos = _synthetic(n_points=5)
+    res = refine_poses(poses, cams, feats, geos)
+    assert not res.ok and "too few" in res.message
+
+
+def test_fused_cloud_keeps_consistent_pixels_only():
+    cam = Intrinsics.centred(100.0, 64, 48)
+    T0 = np.eye(4)
+    T1 = look_at([0.3, 0, 0], [0.3, 0, 5])
+    d0 = np.full((48, 64), 5.0, np.float32)
+    d1 = np.full((48, 64), 5.0, np.float32)
+    d1[:, :10] = 3.0  # inconsistent strip in view 1
+    scene = Scene(["a", "b"], [T0, T1], [cam, cam], [d0, d1], [np.ones_like(d0)] * 2,
+                  [np.ones((48, 64), bool)] * 2)
+    imgs = [np.full((48, 64, 3), 0.5, np.float32)] * 2
+    pts, cols, src = fused_point_cloud(scene, imgs, rel_tol=0.01)
+    assert np.allclose(pts[:, 2], 5.0)  # only the consistent plane survives
+    # the 0.3 m baseline shifts the plane by 6 px: 6 columns leave the other view, 10 hit the strip
+    assert (src[:, 0] == 0).sum() == 48 * (64 - 16)
+    assert (src[:, 0] == 1).sum() == 48 * (64 - 16)
+    assert src[src[:, 0] == 1, 2].min() == 10
+    assert (cols == 128).all()

@@ -1,0 +1,249 @@
+"""run_sparse_recon end to end: the toy room (accuracy against its exact ground truth), every output
+file, and bad input (clear one-line errors, skipped views, no partial output)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipelines.run_sparse_recon import main
+from tests.recon_synthetic import default_rig, look_at, write_scene
+
+TOY = Path(__file__).resolve().parents[1] / "data_samples" / "toy_room"
+TOY_VIEWS = ["view_00.png", "view_01.png", "view_02.png", "view_03.png"]
+
+
+def _toy_subset(dst: Path, names=TOY_VIEWS, with_intrinsics=True) -> Path:
+    if not (TOY / "gt" / "cameras.json").is_file():
+        pytest.skip("data_samples/toy_room is absent (make_sample_scene)")
+    (dst / "images").mkdir(parents=True)
+    (dst / "gt" / "depth").mkdir(parents=True)
+    gt = json.loads((TOY / "gt" / "cameras.json").read_text())
+    for n in names:
+        shutil.copy(TOY / "images" / n, dst / "images" / n)
+        shutil.copy(TOY / "gt" / "depth" / f"{Path(n).stem}.npy", dst / "gt" / "depth")
+    gt["images"] = {n: gt["images"][n] for n in names}
+    (dst / "gt" / "cameras.json").write_text(json.dumps(gt))
+    if with_intrinsics:
+        intr = {n: dict(gt["images"][n]["intrinsics"], source="given", confidence=1.0) for n in names}
+        (dst / "intrinsics.json").write_text(json.dumps(intr))
+    return dst
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    """One reconstruction of 4 toy-room views plus junk: a corrupt image, a duplicate, a text file."""
+    base = tmp_path_factory.mktemp("toy")
+    scene = _toy_subset(base / "scene")
+    (scene / "images" / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 64)
+    shutil.copy(scene / "images" / "view_01.png", scene / "images" / "view_01_copy.png")
+    (scene / "images" / "notes.txt").write_text("not an image")
+    out = base / "out"
+    rc = main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "160"])
+    return rc, scene, out
+
+
+def test_toy_room_accuracy(toy_run):
+    rc, scene, out = toy_run
+    assert rc == 0
+    rep = json.loads((out / "report.json").read_text())
+    pe = rep["ground_truth"]["poses"]
+    assert pe["n_views"] == 4
+    assert pe["max_rel_rot_deg"] <= 1.0  # the issue's target; measured ~0.05
+    assert pe["max_centre_err_pct"] <= 1.0
+    assert rep["ground_truth"]["relative_distance"]["median_rel_dist_err"] < 0.02
+
+
+def test_bad_files_are_skipped_and_listed(toy_run):
+    rc, scene, out = toy_run
+    rep = json.loads((out / "report.json").read_text())
+    assert "unreadable" in rep["skipped"]["broken.png"]
+    assert "duplicate of view_01.png" in rep["skipped"]["view_01_copy.png"]
+    assert rep["ignored_files"] == ["notes.txt"]
+    assert rep["num_images"] == 6 and rep["num_reconstructed"] == 4
+    md = (out / "report.md").read_text()
+    assert "broken.png" in md and "notes.txt" in md
+
+
+def test_output_files(toy_run):
+    import pycolmap
+
+    from calib.camera import Intrinsics
+    from recon.io import read_ply
+
+    rc, scene, out = toy_run
+    cams = json.loads((out / "cameras.json").read_text())
+    assert cams["pose_convention"].startswith("camera-to-world 4x4, OpenCV")
+    assert sorted(cams["images"]) == TOY_VIEWS
+    gt = json.loads((scene / "gt" / "cameras.json").read_text())["images"]
+    for n, e in cams["images"].items():
+        assert e["source"] == "given"
+        assert Intrinsics.from_dict(e["intrinsics"]) == Intrinsics.from_dict(gt[n]["intrinsics"])  # used exactly
+        assert np.allclose(np.array(e["cam_to_world"])[3], [0, 0, 0, 1])
+    assert set(cams["skipped"]) == {"broken.png", "view_01_copy.png"}
+    # COLMAP model with every reconstructed image, PINHOLE with the +0.5 principal point
+    rec = pycolmap.Reconstruction(str(out / "colmap"))
+    assert sorted(im.name for im in rec.images.values()) == TOY_VIEWS
+    assert rec.num_points3D() > 1000
+    for im in rec.images.values():
+        cam = rec.camera(im.camera_id)
+        k = Intrinsics.from_dict(cams["images"][im.name]["intrinsics"])
+        assert cam.model.name == "PINHOLE"
+        assert np.allclose(cam.params, [k.fx, k.fy, k.cx + 0.5, k.cy + 0.5])
+        cfw = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+        M = np.eye(4)
+        M[:3] = np.asarray(cfw.matrix())
+        assert np.allclose(np.linalg.inv(M), cams["images"][im.name]["cam_to_world"], atol=1e-8)
+    assert rec.compute_mean_reprojection_error() < 2.0
+    # coloured points
+    ply = read_ply(out / "points.ply")
+    assert len(ply["points"]) > 10000 and ply["colors"].std() > 10
+    # depth maps at the alignment resolution
+    for n in TOY_VIEWS:
+        d = np.load(out / "depth" / f"{Path(n).stem}.npy")
+        assert d.dtype == np.float32 and d.shape == (120, 160)
+        assert (out / "depth" / f"{Path(n).stem}.png").is_file()
+    for f in ("report.md", "cameras.png", "errors.png", "scene.glb"):
+        assert (out / f).is_file(), f
+    rep = json.loads((out / "report.json").read_text())
+    assert {"pointmaps_s", "align_s", "refine_s", "total_s"} <= set(rep["timings"])
+    assert len(rep["pair_graph"]["pairs"]) == 6
+    assert rep["refinement"]["ok"] and rep["refinement"]["intrinsics"].startswith("fixed")
+    assert all(v["intrinsics_source"] == "given" for v in rep["images"].values())
+    # no temporary folders left beside the output
+    assert [p.name for p in out.parent.iterdir() if p.name.startswith(".")] == []
+
+
+def test_single_image_is_refused(tmp_path, capsys):
+    scene = write_scene(tmp_path / "one", n=1, with_gt=False)
+    out = tmp_path / "out"
+    assert main([str(scene), "-o", str(out), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "need at least two usable images" in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_empty_and_missing_folders(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "readme.md").write_text("x")
+    assert main([str(tmp_path / "empty"), "-o", str(tmp_path / "o1"), "-q"]) == 2
+    assert "no image files" in capsys.readouterr().err
+    assert main([str(tmp_path / "nope"), "-o", str(tmp_path / "o2"), "-q"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_no_overlap_is_refused(tmp_path, capsys):
+    import cv2
+
+    scene = tmp_path / "noise"
+    (scene / "images").mkdir(parents=True)
+    rng = np.random.default_rng(5)
+    intr = {}
+    for k in range(2):
+        img = cv2.GaussianBlur((rng.random((240, 320, 3)) * 255).astype(np.uint8), (0, 0), 1.2)
+        cv2.imwrite(str(scene / "images" / f"n{k}.png"), img)
+        intr[f"n{k}.png"] = {"fx": 300, "fy": 300, "cx": 159.5, "cy": 119.5, "width": 320, "height": 240}
+    (scene / "intrinsics.json").write_text(json.dumps(intr))
+    assert main([str(scene), "-o", str(tmp_path / "out"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "no reconstruction possible" in err and "n0.png-n1.png" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_pure_rotation_is_refused(tmp_path, capsys):
+    cam = default_rig(1)[0][0]
+    rig = [(cam, look_at([0, 0, 0], [0.0, 0.3, 4.0])), (cam, look_at([0, 0, 0], [0.5, 0.3, 4.0]))]
+    scene = write_scene(tmp_path / "rot", rig=rig, with_gt=False)
+    assert main([str(scene), "-o", str(tmp_path / "out"), "-q"]) == 2
+    assert "degenerate baseline" in capsys.readouterr().err
+
+
+def test_existing_output_and_unavailable_generator(tmp_path, capsys):
+    scene = write_scene(tmp_path / "s", n=2, with_gt=False)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert main([str(scene), "-o", str(out), "-q"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (out / "keep.txt").read_text() == "mine"
+    assert main([str(scene), "-o", str(tmp_path / "o2"), "-q", "--pointmaps", "dust3r"]) == 2
+    assert "not available yet" in capsys.readouterr().err
+    assert main([str(scene), "-o", str(tmp_path / "o3"), "-q", "--pointmaps", "depth"]) == 2
+    assert "--depth-dir" in capsys.readouterr().err
+
+
+def test_intrinsics_file_problems(tmp_path, capsys):
+    scene = write_scene(tmp_path / "s", n=2, with_gt=False)
+    bad = {"view_0.png": {"fx": 300, "fy": 300, "cx": 100, "cy": 100, "width": 200, "height": 200}}
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    assert main([str(scene), "-o", str(tmp_path / "o"), "-q", "--intrinsics", str(tmp_path / "bad.json")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.json" in err and "view_0.png" in err and "200x200" in err
+    (tmp_path / "broken.json").write_text("{not json")
+    assert main([str(scene), "-o", str(tmp_path / "o"), "-q", "--intrinsics", str(tmp_path / "broken.json")]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+
+
+def test_interrupted_run_leaves_no_output(tmp_path, monkeypatch, capsys):
+    import pipelines.run_sparse_recon as mod
+
+    scene = write_scene(tmp_path / "s", n=2, with_gt=False)
+
+    def interrupted(out, *args, **kwargs):
+        (out / "cameras.json").write_text("{}")  # something half-written
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mod, "write_outputs", interrupted)
+    out = tmp_path / "out"
+    assert main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "96"]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s"]
+
+
+def test_depth_generator_gives_a_metric_scene(tmp_path):
+    scene = write_scene(tmp_path / "s", n=3)
+    out = tmp_path / "out"
+    rc = main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--pointmaps", "depth",
+               "--depth-dir", str(scene / "gt" / "depth"), "--align-side", "160"])
+    assert rc == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["units"] == "metres"
+    pe = rep["ground_truth"]["poses"]
+    assert pe["max_rel_rot_deg"] < 0.2
+    assert pe["sim3_est_to_gt"]["scale"] == pytest.approx(1.0, abs=0.01)  # metres kept
+    assert json.loads((out / "cameras.json").read_text())["units"] == "metres"
+
+
+def test_intrinsics_from_the_calibrate_chain(tmp_path, monkeypatch):
+    """Images without intrinsics.json get theirs from calib.calibrate (here a stand-in returning
+    the true K), used fixed, with their source recorded."""
+    import calib
+    from calib.camera import Intrinsics
+
+    scene = write_scene(tmp_path / "s", n=3, with_intrinsics=False)
+    gt = json.loads((scene / "gt" / "cameras.json").read_text())["images"]
+    calls = {}
+
+    class Result:
+        def __init__(self, cam):
+            self.intrinsics, self.source, self.confidence = cam, "stand-in", 0.7
+
+    def fake_calibrate(images, method="auto", **kw):
+        calls["method"] = method
+        return [Result(Intrinsics.from_dict(gt[Path(p).name]["intrinsics"])) for p in images]
+
+    monkeypatch.setattr(calib, "calibrate", fake_calibrate)
+    out = tmp_path / "out"
+    assert main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "160",
+                 "--calib-method", "vanishing"]) == 0
+    assert calls["method"] == "vanishing"
+    cams = json.loads((out / "cameras.json").read_text())["images"]
+    assert {e["source"] for e in cams.values()} == {"stand-in"}
+    rep = json.loads((out / "report.json").read_text())
+    assert all(v["intrinsics_confidence"] == 0.7 for v in rep["images"].values())
+    assert rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.3
