@@ -1,8 +1,118 @@
-"""`calibrate` command (not built yet)."""
+"""`calibrate IMAGES_OR_DIR... [--method ...] [-o intrinsics.json]` - per-image intrinsics.
 
-from pipelines._common import not_yet_available
+Prints a table (image, fx, fy, cx, cy, HFoV, source, confidence) and writes JSON mapping each
+image's file name to its intrinsics object plus "source" and "confidence" - the format
+`run_sparse_recon` reads as SCENE_DIR/intrinsics.json or --intrinsics FILE.
+"""
 
-main = not_yet_available("calibrate")
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from pipelines._common import UserError, cli_entry, setup_logging, write_json
+
+logger = logging.getLogger(__name__)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="calibrate", description=__doc__.split("\n")[0])
+    p.add_argument("inputs", nargs="+", type=Path, help="image files and/or folders of images")
+    p.add_argument(
+        "--method",
+        default="auto",
+        choices=("auto", "file", "exif", "dmcalib", "multiview", "vanishing", "pattern", "prior"),
+        help="auto: given file > EXIF > DM-Calib (with weights) > multi-view > vanishing points > prior",
+    )
+    p.add_argument("-o", "--output", type=Path, help="write intrinsics JSON here")
+    p.add_argument("--intrinsics", type=Path, help="known intrinsics (intrinsics.json format); they win in auto")
+    p.add_argument("--dmcalib-weights", type=Path, help="folder with the released DM-Calib checkpoints")
+    p.add_argument("--pattern-size", default="9x6", help="chessboard inner corners COLSxROWS (method pattern)")
+    p.add_argument("--max-side", type=int, default=1600, help="working resolution of the estimators (long side, px)")
+    p.add_argument("--json", action="store_true", help="print the full results (with candidates) as JSON")
+    p.add_argument("-q", "--quiet", action="store_true")
+    return p
+
+
+def collect_images(inputs: list[Path]) -> list[Path]:
+    from calib.image_io import is_image_file, list_images
+
+    images: list[Path] = []
+    for path in inputs:
+        if path.is_dir():
+            found = list_images(path)
+            if not found:
+                logger.warning("%s: no images in this folder", path)
+            images.extend(found)
+        elif path.is_file():
+            if is_image_file(path):
+                images.append(path)
+            else:
+                logger.warning("%s: not an image file; skipped", path)
+        else:
+            raise UserError(f"{path}: no such file or folder")
+    return images
+
+
+def format_table(results) -> str:
+    rows = ["| image | fx | fy | cx | cy | HFoV (deg) | source | confidence |", "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        c = r.intrinsics
+        rows.append(
+            f"| {r.image} | {c.fx:.2f} | {c.fy:.2f} | {c.cx:.2f} | {c.cy:.2f} | {c.hfov_deg:.2f} | "
+            f"{r.source}{' (guess)' if r.is_guess else ''} | {r.confidence:.2f} |"
+        )
+    return "\n".join(rows)
+
+
+@cli_entry
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.quiet)
+    from calib.auto import calibrate, write_intrinsics_file
+    from calib.image_io import ImageReadError, open_image_file
+
+    images = []
+    for path in collect_images(args.inputs):
+        try:
+            with open_image_file(path):
+                pass
+            images.append(path)
+        except ImageReadError as exc:
+            logger.warning("%s; skipped", exc)
+    if not images:
+        raise UserError("no readable images given")
+    names = [p.name for p in images]
+    if len(set(names)) != len(names):
+        raise UserError("two inputs share a file name; intrinsics.json is keyed by file name")
+    try:
+        cols, rows = (int(x) for x in args.pattern_size.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--pattern-size must look like 9x6, got {args.pattern_size!r}") from None
+    results = calibrate(
+        images,
+        method=args.method,
+        intrinsics_file=args.intrinsics,
+        dmcalib_weights=args.dmcalib_weights,
+        max_side=args.max_side,
+        pattern_size=(cols, rows),
+    )
+    if args.json:
+        import json
+
+        from pipelines._common import to_jsonable
+
+        print(json.dumps(to_jsonable([r.to_json() for r in results]), indent=2))
+    else:
+        print(format_table(results))
+    if args.output:
+        write_intrinsics_file(args.output, results)
+        if not args.quiet:
+            print(f"wrote {args.output}", file=sys.stderr)
+    return 0
+
 
 if __name__ == "__main__":
     raise SystemExit(main())

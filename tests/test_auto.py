@@ -1,0 +1,78 @@
+"""The automatic calibration chain: order of sources, candidates, fallbacks and errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from calib import calibrate
+from calib.auto import PRIOR_CONFIDENCE, CalibrationError, prior_intrinsics, read_intrinsics_file
+from calib.camera import Intrinsics
+
+
+def test_prior_is_documented_guess():
+    cam = prior_intrinsics(640, 480)
+    assert cam.fx == pytest.approx(320 / math.tan(math.radians(30)))
+    assert (cam.cx, cam.cy) == (319.5, 239.5)
+    assert cam.hfov_deg == pytest.approx(60.0)
+
+
+def test_blank_images_fall_back_to_flagged_prior():
+    blank = np.full((96, 128, 3), 0.5, np.float32)
+    results = calibrate([blank, blank.copy()], method="auto")
+    assert [r.image for r in results] == ["image_000", "image_001"]
+    for r in results:
+        assert r.source == "prior" and r.is_guess and r.confidence == PRIOR_CONFIDENCE
+        assert r.candidates["multiview"]["intrinsics"] is None  # tried, reason recorded
+        assert "prior" in r.candidates
+
+
+def test_given_file_wins_and_is_rescaled(tmp_path):
+    import cv2
+
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), np.zeros((50, 80, 3), np.uint8))
+    given = {"a.png": dict(Intrinsics(200.0, 200.0, 79.5, 49.5, 160, 100).to_dict(), source="given", confidence=1.0)}
+    (tmp_path / "intrinsics.json").write_text(json.dumps(given))
+    [r] = calibrate([img], intrinsics_file=tmp_path / "intrinsics.json")
+    assert r.source == "file" and r.intrinsics == Intrinsics(100.0, 100.0, 39.5, 24.5, 80, 50)
+    assert any("rescaled" in note for note in r.notes)
+
+
+def test_exif_before_geometry(shared_datasets):
+    path = shared_datasets / "exif_samples" / "sceaux_castle" / "images" / "100_7100.JPG"
+    [r] = calibrate([path])
+    assert r.source == "exif" and abs(r.intrinsics.fx - 2905.88) / 2905.88 < 0.02
+
+
+def test_errors():
+    with pytest.raises(CalibrationError, match="unknown calibration method"):
+        calibrate([np.zeros((8, 8))], method="magic")
+    with pytest.raises(CalibrationError, match="not available"):
+        calibrate([np.zeros((8, 8))], dmcalib_weights="/nonexistent")
+    with pytest.raises(CalibrationError, match="no images"):
+        calibrate([])
+
+
+def test_intrinsics_file_errors(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        read_intrinsics_file(bad)
+    bad.write_text(json.dumps({"a.png": {"fx": 1}}))
+    with pytest.raises(ValueError, match="lacks keys"):
+        read_intrinsics_file(bad)
+
+
+@pytest.mark.slow
+def test_multiview_on_sample_scene():
+    from pipelines.datasets import load_toy_room
+
+    ds = load_toy_room()
+    results = calibrate([v.path for v in ds.views], method="auto")
+    for r, v in zip(results, ds.views):
+        assert r.source == "multiview"
+        assert abs(r.intrinsics.fx - v.intrinsics.fx) / v.intrinsics.fx < 0.03
