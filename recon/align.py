@@ -1099,9 +1099,10 @@ def _refine_full_resolution(prob: _Problem, state: _State, views: list[_ViewSamp
     t0 = time.perf_counter()
     want_grad = opts.refine_passes > 0 and not full_coverage  # samples = every pixel: no gap
 
-    def sweep(st: _State, ts: list[torch.Tensor] | None):
-        g = torch.zeros(lay.n_par, dtype=torch.float64, device=prob.device) if want_grad else None
-        out = [_fuse_depth(prob, st, k, opts, None if ts is None else ts[k], None if ts is None else 2, g, lay)
+    def sweep(st: _State, ts: list[torch.Tensor] | None, need_grad: bool = True):
+        g = torch.zeros(lay.n_par, dtype=torch.float64, device=prob.device) if want_grad and need_grad else None
+        iters = opts.fusion_iters if ts is None else 2  # warm start from the previous sweep
+        out = [_fuse_depth(prob, st, k, opts, None if ts is None else ts[k], iters, g, lay)
                for k in range(prob.n_views)]
         return [o[0] for o in out], [o[1] for o in out], sum(o[2] for o in out), g
 
@@ -1119,7 +1120,7 @@ def _refine_full_resolution(prob: _Problem, state: _State, views: list[_ViewSamp
             for _ in range(3):
                 delta, _ = _reduced_step(lins, H_D, None, lay, mu, g_override=g)
                 trial = _apply_delta(state, delta, lay.nc, lay.edge_offset, opts)
-                t_depths, t_ts, t_loss, t_g = sweep(trial, ts)
+                t_depths, t_ts, t_loss, t_g = sweep(trial, ts, need_grad=passes < opts.refine_passes)
                 if math.isfinite(t_loss) and t_loss < loss:
                     rel = (loss - t_loss) / loss
                     state, depths, ts, loss, g = trial, t_depths, t_ts, t_loss, t_g
