@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -23,14 +22,22 @@ from calib.camera import Intrinsics
 
 logger = logging.getLogger(__name__)
 
+from calib.prior import PRIOR_CONFIDENCE, PRIOR_HFOV_LONG_SIDE_DEG, prior_intrinsics
+
 METHODS = ("auto", "file", "exif", "dmcalib", "multiview", "vanishing", "pattern", "prior")
 
-#: The field-of-view prior: 60 degrees across the long image side (DUSt3R's focal_base, close to
-#: a phone's main camera at ~26-28 mm equivalent), principal point at the centre.
-PRIOR_HFOV_LONG_SIDE_DEG = 60.0
-PRIOR_CONFIDENCE = 0.05
+__all__ = [
+    "CalibrationResult", "CalibrationError", "calibrate", "prior_intrinsics", "read_intrinsics_file",
+    "write_intrinsics_file", "METHODS", "PRIOR_CONFIDENCE", "PRIOR_HFOV_LONG_SIDE_DEG",
+]
+
+#: Multi-view results below this confidence (focal sigma > ~4 %) fall through to the next source.
+MIN_MULTIVIEW_CONFIDENCE = 0.2
 #: Vanishing-point results below this confidence fall through to the prior.
 MIN_VANISHING_CONFIDENCE = 0.3
+#: A multi-view focal that disagrees with a confident vanishing-point focal by more than this
+#: factor keeps its value but has its confidence halved (and a note says so).
+DISAGREEMENT_FACTOR = 1.3
 
 
 @dataclass
@@ -67,12 +74,6 @@ class CalibrationResult:
 
 class CalibrationError(ValueError):
     """A calibration method cannot run with the given input or options."""
-
-
-def prior_intrinsics(width: int, height: int, hfov_long_side_deg: float = PRIOR_HFOV_LONG_SIDE_DEG) -> Intrinsics:
-    """The documented guess: square pixels, `hfov_long_side_deg` across the long side, centred."""
-    focal = 0.5 * max(width, height) / math.tan(math.radians(hfov_long_side_deg) / 2)
-    return Intrinsics.centred(focal, width, height)
 
 
 def read_intrinsics_file(path: str | Path) -> dict[str, Intrinsics]:
@@ -157,15 +158,22 @@ def calibrate(
     max_side: int = 1600,
     prior_hfov_deg: float = PRIOR_HFOV_LONG_SIDE_DEG,
     pattern_size: tuple[int, int] = (9, 6),
+    charuco: Any = None,
     multiview_options: Any = None,
+    vanishing_candidates: bool = True,
 ) -> list[CalibrationResult]:
     """Per-image intrinsics (in each image's pixel frame as `read_image` returns it).
 
     images: paths, LoadedImages or arrays (arrays are named image_000, ...).
     method: "auto" (the chain in the module docstring) or one source alone: "file", "exif",
-    "dmcalib", "multiview", "vanishing", "pattern" (one camera for the whole chessboard set) or
-    "prior". A single method that cannot answer for an image falls back to the prior, flagged.
-    intrinsics_file / known: given intrinsics by file name; they win in "auto".
+    "dmcalib", "multiview", "vanishing", "pattern" (one camera for the whole chessboard or
+    ChArUco set; `charuco=calib.pattern.CharucoSpec(...)`) or "prior". A single method that
+    cannot answer for an image falls back to the prior, flagged.
+    intrinsics_file / known: given intrinsics by file name; they win in "auto" and anchor the
+    multi-view calibration of the others. max_side: working resolution (long side, px) of the
+    geometric estimators. vanishing_candidates: in "auto", also record the vanishing-point
+    estimate of images another source answered (a cross-check; ~1 s per image).
+    dmcalib_weights: the learned calibrator's checkpoints; not available in this version.
     """
     if method not in METHODS:
         raise CalibrationError(f"unknown calibration method {method!r}; choose from {', '.join(METHODS)}")
@@ -208,7 +216,11 @@ def calibrate(
         for k, image in enumerate(inputs):
             if not isinstance(image, Path):
                 continue
-            cam = intrinsics_from_exif(image)
+            try:
+                cam = intrinsics_from_exif(image)
+            except Exception as exc:  # noqa: BLE001 - unreadable metadata falls down the chain
+                logger.warning("%s: EXIF could not be read (%s)", names[k], exc)
+                cam = None
             if cam is not None:
                 candidates[k]["exif"] = _candidate(cam, 0.8)
                 take(k, cam, "exif", 0.8)
@@ -216,51 +228,90 @@ def calibrate(
     if method == "pattern":
         from calib.pattern import calibrate_pattern
 
-        result = calibrate_pattern(inputs, pattern_size=pattern_size)
+        result = calibrate_pattern(inputs, pattern_size=pattern_size, charuco=charuco)
         for k in range(n):
-            if result.intrinsics is not None and (result.intrinsics.width, result.intrinsics.height) == sizes[k]:
-                candidates[k]["pattern"] = _candidate(result.intrinsics, result.confidence, f"rms {result.rms_px:.3f} px")
+            if k in result.used and result.intrinsics is not None:
+                note = f"{result.board}, rms {result.rms_px:.3f} px over {len(result.used)} views"
+                candidates[k]["pattern"] = _candidate(result.intrinsics, result.confidence, note)
                 take(k, result.intrinsics, "pattern", result.confidence)
+            elif result.intrinsics is not None and (result.intrinsics.width, result.intrinsics.height) == sizes[k]:
+                # same camera, board not usable in this view: the set's calibration still applies
+                note = f"{result.rejected.get(k, 'board not used')}; the set's calibration applies"
+                candidates[k]["pattern"] = _candidate(result.intrinsics, 0.5 * result.confidence, note)
+                take(k, result.intrinsics, "pattern", 0.5 * result.confidence)
+                notes[k].append(note)
             else:
                 notes[k].append(result.rejected.get(k, "pattern calibration failed"))
 
+    vanishing: dict[int, Any] = {}
+
+    def run_vanishing(k: int):
+        if k not in vanishing:
+            from calib.vanishing import calibrate_vanishing
+
+            try:
+                vanishing[k] = calibrate_vanishing(inputs[k], max_side=max_side)
+            except Exception as exc:  # noqa: BLE001 - a failed estimator falls through to the prior
+                logger.warning("%s: vanishing-point calibration failed (%s)", names[k], exc)
+                vanishing[k] = None
+        return vanishing[k]
+
     if method in ("auto", "multiview"):
         open_ = [k for k in range(n) if chosen[k] is None]
-        if len(open_) >= 1 and n >= 2:
-            from calib.multiview import calibrate_multiview
+        if open_ and n >= 2:
+            from calib.multiview import MultiViewOptions, calibrate_multiview
 
             anchors = {k: chosen[k][0] for k in range(n) if chosen[k] is not None}
+            options = multiview_options or MultiViewOptions(max_side=max_side)
             try:
-                mv = calibrate_multiview(inputs, options=multiview_options, known=anchors)
+                mv = calibrate_multiview(inputs, options=options, known=anchors)
             except Exception as exc:  # noqa: BLE001 - any failure falls down the chain
                 logger.warning("multi-view calibration failed (%s); falling back", exc)
                 mv = None
             for k in open_:
                 if mv is not None and mv.intrinsics[k] is not None:
-                    candidates[k]["multiview"] = _candidate(mv.intrinsics[k], mv.confidence[k])
-                    take(k, mv.intrinsics[k], "multiview", mv.confidence[k])
+                    conf = mv.confidence[k]
+                    note = "principal point estimated" if mv.principal_point_estimated[k] else "principal point at the centre"
+                    if method == "auto" and vanishing_candidates:
+                        vp = run_vanishing(k)
+                        if vp is not None and vp.intrinsics is not None and vp.confidence >= 0.4:
+                            ratio = mv.intrinsics[k].fx / vp.intrinsics.fx
+                            if max(ratio, 1 / ratio) > DISAGREEMENT_FACTOR:
+                                conf *= 0.5
+                                notes[k].append(
+                                    f"multiview focal {mv.intrinsics[k].fx:.1f} px disagrees with the vanishing-point "
+                                    f"focal {vp.intrinsics.fx:.1f} px by {max(ratio, 1 / ratio):.2f}x; confidence halved"
+                                )
+                    candidates[k]["multiview"] = _candidate(mv.intrinsics[k], conf, note)
+                    if conf >= MIN_MULTIVIEW_CONFIDENCE or method == "multiview":
+                        take(k, mv.intrinsics[k], "multiview", conf)
+                    else:
+                        notes[k].append(f"multiview: confidence {conf:.2f} too low (focal poorly constrained)")
                 else:
                     reason = "multi-view calibration failed" if mv is None else mv.unconstrained.get(k, "not constrained")
                     candidates[k]["multiview"] = _candidate(None, 0.0, reason)
                     notes[k].append(f"multiview: {reason}")
-        elif n < 2 and method == "multiview":
-            notes[0].append("multiview: needs at least two overlapping images")
+        elif n < 2 and method in ("auto", "multiview"):
+            msg = "multiview: needs at least two overlapping images"
+            candidates[0]["multiview"] = _candidate(None, 0.0, msg)
+            notes[0].append(msg)
+            if method == "multiview":
+                logger.warning("multi-view calibration needs at least two overlapping images; got one")
 
     if method in ("auto", "vanishing"):
-        from calib.vanishing import calibrate_vanishing
-
         for k in range(n):
-            if chosen[k] is not None:
+            if chosen[k] is not None and not (method == "auto" and vanishing_candidates):
                 continue
-            try:
-                vp = calibrate_vanishing(inputs[k], max_side=max_side)
-            except Exception as exc:  # noqa: BLE001 - a failed estimator falls through to the prior
-                logger.warning("%s: vanishing-point calibration failed (%s)", names[k], exc)
+            vp = run_vanishing(k)
+            if vp is None:
                 continue
-            candidates[k]["vanishing"] = _candidate(vp.intrinsics, vp.confidence, f"{vp.n_orthogonal} orthogonal directions")
+            note = f"{vp.n_orthogonal} orthogonal directions"
+            if vp.principal_point_estimated:
+                note += ", principal point estimated"
+            candidates[k]["vanishing"] = _candidate(vp.intrinsics, vp.confidence, note)
             if vp.intrinsics is not None and vp.confidence >= MIN_VANISHING_CONFIDENCE:
                 take(k, vp.intrinsics, "vanishing", vp.confidence)
-            else:
+            elif chosen[k] is None:
                 notes[k].append(f"vanishing: {vp.n_orthogonal} orthogonal directions, confidence {vp.confidence:.2f}")
 
     results = []
@@ -270,7 +321,8 @@ def calibrate(
         if chosen[k] is None:
             if method not in ("auto", "prior"):
                 notes[k].append(f"{method} could not calibrate this image; using the field-of-view prior")
-            logger.warning("%s: no estimator could calibrate this image; using the field-of-view prior (a guess)", names[k])
+            if method != "prior":
+                logger.warning("%s: no estimator could calibrate this image; using the field-of-view prior (a guess)", names[k])
             chosen[k] = (prior, "prior", PRIOR_CONFIDENCE)
         cam, source, confidence = chosen[k]
         results.append(CalibrationResult(names[k], cam, source, float(np.clip(confidence, 0.0, 1.0)), candidates[k], notes[k]))

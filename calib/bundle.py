@@ -197,6 +197,15 @@ def _group_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     return np.asarray(A @ flat).reshape((n,) + values.shape[1:])
 
 
+def _inv3(H: np.ndarray) -> np.ndarray:
+    """Inverse of a stack of 3x3 blocks; singular blocks (a point seen only with ~zero weight)
+    get a pseudo-inverse instead of an exception."""
+    try:
+        return np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(H, hermitian=True)
+
+
 def _cauchy_weights(r_norm: np.ndarray, scale: float) -> np.ndarray:
     return 1.0 / (1.0 + (r_norm / scale) ** 2)
 
@@ -267,21 +276,53 @@ def _normal_equations(p: BundleProblem):
     return Hcc, gc, Hcp_obs, Hpp, gp, nM
 
 
+class _Schur:
+    """Reduced camera system S = Hcc - Hcp Hpp^-1 Hpc and the products the solver needs, from the
+    per-observation (camera, point) blocks: S is accumulated per pair of cameras over the points
+    they share (one BLAS product per pair)."""
+
+    def __init__(self, p: BundleProblem, Hcc: np.ndarray, Hcp_obs: np.ndarray, Hpp_inv: np.ndarray):
+        N, M = p.n_cams, len(Hpp_inv)
+        self.p, self.Hcp_obs, self.Hpp_inv = p, Hcp_obs, Hpp_inv
+        self.Y_obs = np.matmul(Hcp_obs, Hpp_inv[p.obs_pt])  # (K, 9, 3)
+        table = -np.ones((N, M), dtype=np.int64)
+        table[p.obs_cam, p.obs_pt] = np.arange(len(p.obs_cam))
+        S = Hcc.copy()
+        for a in range(N):
+            for b in range(a, N):
+                common = (table[a] >= 0) & (table[b] >= 0)
+                if not common.any():
+                    continue
+                ia, ib = table[a, common], table[b, common]
+                Ya = self.Y_obs[ia].transpose(1, 0, 2).reshape(CAM_DOF, -1)
+                Hb = Hcp_obs[ib].transpose(1, 0, 2).reshape(CAM_DOF, -1)
+                block = Ya @ Hb.T
+                S[a * CAM_DOF : (a + 1) * CAM_DOF, b * CAM_DOF : (b + 1) * CAM_DOF] -= block
+                if b != a:
+                    S[b * CAM_DOF : (b + 1) * CAM_DOF, a * CAM_DOF : (a + 1) * CAM_DOF] -= block.T
+        self.S = S
+
+    def reduced_gradient(self, gc: np.ndarray, gp: np.ndarray) -> np.ndarray:
+        """gc - Hcp Hpp^-1 gp."""
+        p = self.p
+        N = p.n_cams
+        out = gc.copy()
+        yg = np.matmul(self.Y_obs, gp[p.obs_pt][:, :, None])[..., 0]  # (K, 9)
+        out[: N * CAM_DOF] -= _group_sum(p.obs_cam, yg, N).reshape(-1)
+        return out
+
+    def point_step(self, gp: np.ndarray, dcam: np.ndarray) -> np.ndarray:
+        """dX_j = -Hpp_j^-1 (gp_j + Hpc_j dc)."""
+        p = self.p
+        hd = np.matmul(self.Hcp_obs.transpose(0, 2, 1), dcam[p.obs_cam][:, :, None])[..., 0]  # (K, 3)
+        rhs = gp + _group_sum(p.obs_pt, hd, len(gp))
+        return -np.einsum("mij,mj->mi", self.Hpp_inv, rhs)
+
+
 def _schur(p: BundleProblem, Hcc, Hcp_obs, Hpp_inv):
-    """S = Hcc - Hcp Hpp^-1 Hpc with dense (cameras x points) blocks: every observation is one
-    (camera, point) block, so the blocks are scattered without accumulation and S is one BLAS
-    product. Returns (S, (Y, Hcp, Hpp_inv)) with Y = Hcp Hpp^-1."""
-    N, M = p.n_cams, len(Hpp_inv)
-    Y_obs = np.matmul(Hcp_obs, Hpp_inv[p.obs_pt])  # (K, 9, 3)
-    Y = np.zeros((N, CAM_DOF, M, 3))
-    Hcp = np.zeros((N, CAM_DOF, M, 3))
-    Y[p.obs_cam, :, p.obs_pt, :] = Y_obs
-    Hcp[p.obs_cam, :, p.obs_pt, :] = Hcp_obs
-    Y = Y.reshape(N * CAM_DOF, 3 * M)
-    Hcp = Hcp.reshape(N * CAM_DOF, 3 * M)
-    S = Hcc.copy()
-    S[: N * CAM_DOF, : N * CAM_DOF] -= Y @ Hcp.T
-    return S, (Y, Hcp, Hpp_inv)
+    """(S, _Schur) - kept for the covariance."""
+    sc = _Schur(p, Hcc, Hcp_obs, Hpp_inv)
+    return sc.S, sc
 
 
 def _apply_step(p: BundleProblem, dcam: np.ndarray, dM: np.ndarray | None, dpts: np.ndarray) -> None:
@@ -306,14 +347,17 @@ def solve(p: BundleProblem, max_iterations: int = 50, tol: float = 1e-7, covaria
         Hcc, gc, Hcp_obs, Hpp, gp, nM = _normal_equations(p)
         free_full = np.concatenate([free.reshape(-1), np.ones(nM, dtype=bool)])
         improved = False
-        for _ in range(10):
-            Hpp_d = Hpp + lam * (np.einsum("kii->ki", Hpp)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
-            Hpp_inv = np.linalg.inv(Hpp_d)
-            S, (Y, Hcp, Pinv) = _schur(p, Hcc, Hcp_obs, Hpp_inv)
-            # reduced gradient
-            gred = gc.copy()
-            gred[: N * CAM_DOF] -= Y @ gp.reshape(-1)
-            Sf = S[np.ix_(free_full, free_full)]
+        schur = None
+        lam_pts = None
+        for attempt in range(10):
+            # the Schur complement is rebuilt only when the point damping is far from the current
+            # lambda (every other rejection); camera damping always follows lambda
+            if schur is None or lam > 60 * lam_pts:
+                lam_pts = lam
+                Hpp_d = Hpp + lam * (np.einsum("kii->ki", Hpp)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
+                schur = _Schur(p, Hcc, Hcp_obs, _inv3(Hpp_d))
+                gred = schur.reduced_gradient(gc, gp)
+            Sf = schur.S[np.ix_(free_full, free_full)]
             diag = np.diag(Sf).copy()
             Sf = Sf + lam * np.diag(np.maximum(diag, 1e-9)) + 1e-12 * np.eye(len(diag))
             try:
@@ -325,9 +369,7 @@ def solve(p: BundleProblem, max_iterations: int = 50, tol: float = 1e-7, covaria
             dx[free_full] = dx_free
             dcam = dx[: N * CAM_DOF].reshape(N, CAM_DOF)
             dM = dx[N * CAM_DOF :] if nM else None
-            # back-substitution for the points: dX_j = -Hpp_j^-1 (gp_j + Hpc_j dc)
-            rhs = (gp.reshape(-1) + Hcp.T @ dcam.reshape(-1)).reshape(-1, 3)
-            dpts = -np.einsum("mij,mj->mi", Pinv, rhs)
+            dpts = schur.point_step(gp, dcam)
             trial = p.copy()
             _apply_step(trial, dcam, dM, dpts)
             new_cost = total_cost(trial)
@@ -363,15 +405,20 @@ def intrinsics_covariance(p: BundleProblem) -> np.ndarray:
     N = p.n_cams
     free = _free_camera_mask(p)
     Hcc, gc, Hcp_obs, Hpp, gp, nM = _normal_equations(p)
-    Hpp_inv = np.linalg.inv(Hpp + 1e-9 * np.eye(3))
+    Hpp_inv = _inv3(Hpp + 1e-9 * np.eye(3))
     S, _ = _schur(p, Hcc, Hcp_obs, Hpp_inv)
     free_full = np.concatenate([free.reshape(-1), np.ones(nM, dtype=bool)])
     Sf = S[np.ix_(free_full, free_full)]
+    if not np.all(np.isfinite(Sf)):
+        return np.full((N, 3, 3), np.inf)
     # Jacobi scaling before the pseudo-inverse: parameters of very different units (radians,
     # pixels, log focal) and the scale gauge (one null direction) are then handled robustly
-    d = np.sqrt(np.maximum(np.diag(Sf), 1e-300))
+    d = np.sqrt(np.clip(np.diag(Sf), 1e-150, 1e150))
     Sn = Sf / np.outer(d, d)
-    evals, evecs = np.linalg.eigh(Sn)
+    try:
+        evals, evecs = np.linalg.eigh(Sn)
+    except np.linalg.LinAlgError:
+        return np.full((N, 3, 3), np.inf)
     keep = evals > 1e-10 * max(float(evals.max()), 1e-300)
     cov_f = (evecs[:, keep] / evals[keep]) @ evecs[:, keep].T / np.outer(d, d)
     r, _ = _point_terms(p, False)
@@ -379,7 +426,7 @@ def intrinsics_covariance(p: BundleProblem) -> np.ndarray:
     inl = rn < 3 * p.robust_scale
     dof = max(1, 2 * int(inl.sum()) - int(free_full.sum()) - 3 * len(p.points))
     s2 = float(np.sum(rn[inl] ** 2) / dof) if inl.any() else 1.0
-    s2 = max(s2, 1.0)  # never claim more precision than the stated sigmas
+    s2 = max(s2, 1.0)  # never claim more precision than the stated sigmas (decisions rely on it)
     full = np.full((len(free_full), len(free_full)), np.inf)
     idx = np.flatnonzero(free_full)
     full[np.ix_(idx, idx)] = cov_f * s2

@@ -1,19 +1,30 @@
 """Multi-view self-calibration: every image of an overlapping set gets its own focal length (zoom)
-and, where the data constrain it, its own principal point.
+and, where the data demand it, its own principal point (cropped photos).
 
-Pipeline (all at a working resolution, long side <= `max_side`; results scaled back exactly):
-1. SIFT features and mutual ratio-test matches for every pair; fundamental matrices by MAGSAC++.
-2. Bougnoux's closed-form focal pair per fundamental matrix (principal points at the centres),
-   a robust consensus per image (median in log f), refined jointly by the Mendonça-Cipolla
-   essential-matrix cost over the view graph.
-3. Incremental reconstruction (relative pose of the best pair, PnP for the others, multi-view
-   triangulation) and bundle adjustment with one camera per image (pose, focal).
-4. Where the images show a Manhattan scene, line segments are tied to three orthogonal world
-   directions shared by all views (`calib.bundle`), and the bundle adjustment also frees each
-   image's principal point. A principal point is kept only when the data reject the image centre
-   (Wald test on its covariance) and its uncertainty is small; otherwise it stays at the centre.
+Pipeline (at a working resolution, long side <= `max_side`; results scaled back exactly):
+1. SIFT features (RootSIFT) and mutual ratio-test matches for every pair; fundamental matrices by
+   MAGSAC++; pairs a homography explains (planar scene, pure rotation) give no focal.
+2. Starting intrinsics, two hypotheses: (a) Bougnoux's closed-form focal pair per fundamental
+   matrix with centred principal points, a robust consensus per image (weighted median of
+   log f) refined by the Mendonça-Cipolla cost over the view graph; (b) `calib.selfcal`: focal
+   lengths *and* principal points from the fundamental matrices together with each image's
+   orthogonal vanishing points (needed when crops move the principal point far from the centre,
+   where (a) is badly biased). When (a) and (b) agree, only one is reconstructed.
+3. Per hypothesis: incremental reconstruction (relative pose of the best pair, EPnP for the
+   others, multi-view triangulation) with bundle adjustment of one camera per image
+   (`calib.bundle`; principal points free under a weak prior during this stage).
+4. Where the scene is man-made, the images' line segments are tied to three orthogonal world
+   directions shared by all views and the bundle adjustment frees every principal point. The set
+   keeps its estimated principal points only when at least one image rejects the centre (Wald
+   test on the covariance) by more than `pp_min_offset` of the image, and each image keeps it
+   only if it is bounded (sigma < `pp_max_sigma`); otherwise all stay at the centre. Deciding
+   for the set avoids the common-mode bias a partial reset causes. The final focal lengths
+   come from the point reprojections with those principal points held.
+5. The hypothesis that explains the data best (truncated reprojection + line error over the same
+   tracks and segments) wins.
 
-Images that share too few verified matches, are blank, or cannot be registered are reported in
+Images that share too few verified matches, are blank, only appear in homography pairs, cannot be
+registered, or whose focal stays unconstrained (sigma > `max_focal_sigma`) are reported in
 `unconstrained` with the reason; their intrinsics are None.
 """
 
@@ -59,6 +70,7 @@ class MultiViewOptions:
     vp_sigma_rad: float = 0.001  # precision floor of one image's vanishing direction (correlated errors)
     selfcal_starts: int = 8
     manhattan_axes: int = 3
+    max_focal_sigma: float = 0.15  # images whose focal sigma exceeds this are reported unconstrained
     focal_from_points: bool = True  # final focal lengths from points only, principal points held  # random starts of the epipolar + Manhattan initialisation
     pp_prior_sigma: float = 0.25  # weak Gaussian prior of the principal point at the centre (x long side)
     loose_threshold_factor: float = 8.0  # first triangulation / PnP before any bundle adjustment
@@ -600,11 +612,21 @@ def _prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intr
             pairs.append(pg)
     t2 = time.perf_counter()
     connected = np.zeros(n, dtype=bool)
+    general = np.zeros(n, dtype=bool)  # part of at least one pair that is not a homography
     for pg in pairs:
         connected[pg.i] = connected[pg.j] = True
+        if pg.h_ratio <= opt.max_h_ratio:
+            general[pg.i] = general[pg.j] = True
     for k in range(n):
-        if not connected[k] and k not in unconstrained:
+        if k in unconstrained:
+            continue
+        if not connected[k]:
             unconstrained[k] = f"shares fewer than {opt.min_pair_inliers} verified matches with every other image"
+        elif not general[k]:
+            unconstrained[k] = ("every image pair it is part of is explained by one homography (a planar scene or "
+                                "a pure rotation): multi-view self-calibration is degenerate")
+    pairs = [pg for pg in pairs if pg.i not in unconstrained and pg.j not in unconstrained]
+    connected &= np.array([k not in unconstrained for k in range(n)])
     vanishing: dict[int, Any] = {}
     if opt.use_lines and opt.estimate_principal_point is not False:
         for k in range(n):
@@ -638,8 +660,14 @@ def _initial_hypotheses(prep: _Prepared, opt: MultiViewOptions) -> list[tuple[st
     for k, vr in prep.vanishing.items():
         if vr.intrinsics is not None and not prep.known_mask[k] and not has_f[k]:
             f_start[k] = vr.intrinsics.fx
+    # the strongest pairs of every image (at most 4 each) keep the cost linear in the image count
+    chosen: set[int] = set()
+    for k in range(prep.n):
+        mine = sorted((q for q, pg in enumerate(prep.pairs) if k in (pg.i, pg.j)), key=lambda q: -prep.pairs[q].n_inliers)
+        chosen.update(mine[:4])
+    sc_pairs = [prep.pairs[q] for q in sorted(chosen)]
     sc = initial_intrinsics(
-        prep.work, [(pg.i, pg.j, pg.F, pg.n_inliers) for pg in prep.pairs], lines, f_start,
+        prep.work, [(pg.i, pg.j, pg.F, pg.n_inliers) for pg in sc_pairs], lines, f_start,
         fixed=prep.known_mask, c_fixed=prep.c0, n_random_starts=opt.selfcal_starts, seed=opt.seed,
     )
     if sc is None:
@@ -798,8 +826,14 @@ def _refine(prep: _Prepared, rec: _Reconstruction, reference: int, opt: MultiVie
     if prob.has_lines:
         R_cur = prob.R_M.copy()
     if refine_c.any() and opt.estimate_principal_point is None:
+        # Decide for the set, not per image: partial resets bias the others through the common
+        # mode (a shared principal-point shift plus a global rotation). Principal points are
+        # estimated when at least one image's centre is rejected (Wald test) by a clear margin
+        # (offset > pp_min_offset of the image: small offsets of real cameras trade a little
+        # e_b for a better-conditioned focal length); images whose principal point stays
+        # unbounded (sigma > pp_max_sigma) keep the centre.
         cov = report.intrinsics_cov
-        reset = False
+        bounded, decisive = {}, False
         for pos, i in enumerate(regs):
             if not refine_c[i]:
                 continue
@@ -811,18 +845,14 @@ def _refine(prep: _Prepared, rec: _Reconstruction, reference: int, opt: MultiVie
                 chi2 = float(d @ np.linalg.solve(C, d)) if math.isfinite(sig) else 0.0
             except np.linalg.LinAlgError:
                 chi2 = 0.0
-            # keep a principal point only where the data reject the centre (Wald test), bound it,
-            # and the offset matters (> 2% of the image: small offsets of real cameras trade a
-            # little e_b for a better-conditioned focal length)
-            keep = (
-                math.isfinite(sig)
-                and sig < opt.pp_max_sigma * long_side
-                and chi2 > opt.pp_test_chi2
-                and float(np.linalg.norm(d)) > opt.pp_min_offset * long_side
-            )
-            logger.debug("image %d: pp offset %s px, sigma %.1f px, chi2 %.1f -> %s", i, d.round(1), sig, chi2,
-                         "estimated" if keep else "centre")
-            if not keep:
+            bounded[int(i)] = math.isfinite(sig) and sig < opt.pp_max_sigma * long_side
+            clear = bounded[int(i)] and chi2 > opt.pp_test_chi2 and float(np.linalg.norm(d)) > opt.pp_min_offset * long_side
+            decisive |= clear
+            logger.debug("image %d: pp offset %s px, sigma %.1f px, chi2 %.1f%s", i, d.round(1), sig, chi2,
+                         " (clearly off-centre)" if clear else "")
+        reset = False
+        for i, ok in bounded.items():
+            if not (ok and decisive):
                 refine_c[i] = False
                 rec.c[i] = prep.c0[i]
                 reset = True
@@ -938,12 +968,16 @@ def calibrate_multiview(
     last_reasons = dict(prep.unconstrained)
     for name, f, c, has_f in hyps:
         rng = np.random.default_rng(opt.seed)
-        rec, reference, reasons = _reconstruct(prep, f, c, has_f, opt, rng)
-        last_reasons = reasons
-        if rec is None:
-            logger.debug("hypothesis %s: reconstruction failed", name)
+        try:
+            rec, reference, reasons = _reconstruct(prep, f, c, has_f, opt, rng)
+            last_reasons = reasons
+            if rec is None:
+                logger.debug("hypothesis %s: reconstruction failed", name)
+                continue
+            report, regs, pp_free, R_M = _refine(prep, rec, reference, opt, rng)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+            logger.warning("multi-view: the %s start failed numerically (%s)", name, exc)
             continue
-        report, regs, pp_free, R_M = _refine(prep, rec, reference, opt, rng)
         if report is None:
             continue
         hyp = _Hypothesis(name, rec, reference, pp_free, R_M, report, regs, reasons)
@@ -955,7 +989,7 @@ def calibrate_multiview(
     best = min(results, key=lambda h: h.score)
     t_end = time.perf_counter()
     timings = dict(prep.timings, init=t_init - t_start - sum(prep.timings.values()), reconstruct_refine=t_end - t_init)
-    return _result(prep, best, known, results, timings, t_end - t_start)
+    return _result(prep, best, known, results, timings, t_end - t_start, opt)
 
 
 def _empty_result(n: int, reasons: dict[int, str]) -> MultiViewResult:
@@ -966,7 +1000,7 @@ def _empty_result(n: int, reasons: dict[int, str]) -> MultiViewResult:
 
 
 def _result(prep: _Prepared, best: _Hypothesis, known: dict[int, Intrinsics], all_hyps: list[_Hypothesis],
-            timings: dict[str, float], seconds: float) -> MultiViewResult:
+            timings: dict[str, float], seconds: float, opt: MultiViewOptions) -> MultiViewResult:
     n = prep.n
     rec, report = best.rec, best.report
     unconstrained = dict(best.unconstrained)
@@ -987,14 +1021,20 @@ def _result(prep: _Prepared, best: _Hypothesis, known: dict[int, Intrinsics], al
             conf[i] = 1.0
             continue
         w, h = prep.work[i]
+        sig_f[i] = float(math.sqrt(max(cov[pos, 0, 0], 0.0)))
+        if not sig_f[i] < opt.max_focal_sigma:
+            unconstrained[i] = (f"registered, but the views leave its focal length unconstrained "
+                                f"(sigma {100 * sig_f[i]:.0f} %; too little parallax or too few views)")
+            sig_f[i] = math.inf
+            continue
         cam = Intrinsics(rec.f[i], rec.f[i], rec.c[i, 0], rec.c[i, 1], w, h)
         intr[i] = cam.resized_to(*prep.sizes[i])
-        sig_f[i] = float(math.sqrt(max(cov[pos, 0, 0], 0.0)))
         if best.pp_free[i]:
             sig_c[i] = float(math.sqrt(max(cov[pos, 1, 1], cov[pos, 2, 2], 0.0)) / prep.scale[i])
         pp_est[i] = bool(best.pp_free[i])
         n_obs = int(report.n_obs_per_camera[pos])
-        conf[i] = float(0.9 / math.sqrt(1.0 + (sig_f[i] / 0.01) ** 2) * min(1.0, n_obs / 100.0))
+        # 0.9 at a precise focal, 0.64 at a 2 % sigma, 0.4 at 4 %; fewer than 100 observations scale it down
+        conf[i] = float(0.9 / math.sqrt(1.0 + (sig_f[i] / 0.02) ** 2) * min(1.0, n_obs / 100.0))
     for i in range(n):
         if intr[i] is None and i not in unconstrained:
             unconstrained[i] = "not registered in the reconstruction"

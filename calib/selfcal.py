@@ -183,7 +183,7 @@ def initial_intrinsics(
     for x0 in starts:
         x0 = np.clip(x0, lower + 1e-6, upper - 1e-6)
         try:
-            res = least_squares(residuals, x0, bounds=(lower, upper), loss="cauchy", f_scale=3.0, max_nfev=100,
+            res = least_squares(residuals, x0, bounds=(lower, upper), loss="cauchy", f_scale=3.0, max_nfev=60,
                                 ftol=1e-6, xtol=1e-6)
         except (np.linalg.LinAlgError, ValueError):
             continue

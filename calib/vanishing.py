@@ -49,6 +49,7 @@ class VanishingOptions:
     pp_sigma_max: float = 0.03  # estimate the principal point only if its sigma < this x half-size
     min_direction_angle_deg: float = 20.0  # candidate directions closer than this are one direction
     max_refined_hypotheses: int = 5
+    ambiguity_margin: float = 0.3  # full confidence only if alternatives explain < 70 % of the segments
     min_third_share: float = 0.05  # the weakest of three directions needs this share of the support
     seed: int = 0
 
@@ -506,6 +507,17 @@ def _calibrate_gray(gray: np.ndarray, opt: VanishingOptions, estimate_pp: bool |
     # confidence: two directions 0.35-0.5, three 0.5-0.7, scaled down by the focal uncertainty
     base = 0.7 if nd == 3 else 0.5
     conf = base / (1.0 + (best.sigma_f / 0.02) ** 2) ** 0.5
+    # ambiguity: another Manhattan explanation with a clearly different focal (> 20 %) that
+    # explains almost as many segments makes the answer a coin toss (e.g. a non-orthogonal
+    # floor pattern taken for the third direction); the confidence drops with the margin
+    alternatives = [score(ft) for ft in fits if abs(math.log(ft.f / best.f)) > math.log(1.2)]
+    best_score = max(score(best), 1e-9)
+    ambiguity = max(alternatives, default=0.0) / best_score
+    if ambiguity > 0.0:
+        factor = float(np.clip((1.0 - ambiguity) / opt.ambiguity_margin, 0.1, 1.0))
+        if factor < 1.0:
+            notes.append(f"an alternative with a different focal explains {100 * ambiguity:.0f}% as many segments")
+        conf *= factor
     if not pp_est:
         notes.append("principal point kept at the image centre")
     intr = Intrinsics(best.f, best.f, best.cx, best.cy, w, h)

@@ -12,7 +12,7 @@ import logging
 import sys
 from pathlib import Path
 
-from pipelines._common import UserError, cli_entry, setup_logging, write_json
+from pipelines._common import UserError, cli_entry, setup_logging
 
 logger = logging.getLogger(__name__)
 
@@ -30,6 +30,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--intrinsics", type=Path, help="known intrinsics (intrinsics.json format); they win in auto")
     p.add_argument("--dmcalib-weights", type=Path, help="folder with the released DM-Calib checkpoints")
     p.add_argument("--pattern-size", default="9x6", help="chessboard inner corners COLSxROWS (method pattern)")
+    p.add_argument("--board", choices=("chessboard", "charuco"), default="chessboard", help="pattern type (method pattern)")
+    p.add_argument("--charuco-squares", default="7x5", help="ChArUco squares COLSxROWS (--board charuco)")
+    p.add_argument("--charuco-dict", default="DICT_5X5_100", help="ArUco dictionary of the ChArUco board")
+    p.add_argument("--charuco-marker-ratio", type=float, default=0.75, help="marker side / square side")
+    p.add_argument("--prior-hfov", type=float, default=60.0, help="field-of-view prior across the long side (deg)")
     p.add_argument("--max-side", type=int, default=1600, help="working resolution of the estimators (long side, px)")
     p.add_argument("--json", action="store_true", help="print the full results (with candidates) as JSON")
     p.add_argument("-q", "--quiet", action="store_true")
@@ -67,6 +72,16 @@ def format_table(results) -> str:
     return "\n".join(rows)
 
 
+def _grid(text: str, option: str) -> tuple[int, int]:
+    try:
+        cols, rows = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise UserError(f"{option} must look like 9x6, got {text!r}") from None
+    if cols < 2 or rows < 2:
+        raise UserError(f"{option} needs at least 2x2, got {text!r}")
+    return cols, rows
+
+
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
@@ -87,10 +102,15 @@ def main(argv: list[str] | None = None) -> int:
     names = [p.name for p in images]
     if len(set(names)) != len(names):
         raise UserError("two inputs share a file name; intrinsics.json is keyed by file name")
-    try:
-        cols, rows = (int(x) for x in args.pattern_size.lower().split("x"))
-    except ValueError:
-        raise UserError(f"--pattern-size must look like 9x6, got {args.pattern_size!r}") from None
+    cols, rows = _grid(args.pattern_size, "--pattern-size")
+    charuco = None
+    if args.board == "charuco":
+        from calib.pattern import CharucoSpec
+
+        if not 0.0 < args.charuco_marker_ratio < 1.0:
+            raise UserError("--charuco-marker-ratio must be in (0, 1)")
+        charuco = CharucoSpec(_grid(args.charuco_squares, "--charuco-squares"), 1.0, args.charuco_marker_ratio,
+                              args.charuco_dict)
     results = calibrate(
         images,
         method=args.method,
@@ -98,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
         dmcalib_weights=args.dmcalib_weights,
         max_side=args.max_side,
         pattern_size=(cols, rows),
+        charuco=charuco,
+        prior_hfov_deg=args.prior_hfov,
     )
     if args.json:
         import json

@@ -153,6 +153,10 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
             "iterations": opt.get("iterations"),
             "optimizer": (align_info.get("options", {}) or {}).get("optimizer") if isinstance(align_info, dict) else None,
             "optimize_focal": opts.optimize_focal,
+            "initialisation": (align_info.get("initialisation", "global alignment")
+                               if isinstance(align_info, dict) else "global alignment"),
+            "note": align_info.get("alignment_error") or align_info.get("optimize_focal_fallback")
+            if isinstance(align_info, dict) else None,
         },
         "refinement": result.refine.to_json() if result.refine is not None else {"ok": False, "message": "not run"},
         "num_points": int(num_points),
@@ -222,6 +226,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
                      f"{p['median_tri_angle_deg']:.2f} | {note} |")
     al, rf = rep["alignment"], rep["refinement"]
     lines += ["", "## Alignment and refinement", "",
+              f"- initialisation: {al.get('initialisation')}" + (f" ({al['note']})" if al.get("note") else ""),
               f"- global alignment loss: {_fmt(al['loss'], 6)} ({_fmt(al.get('iterations'))} iterations, "
               f"optimize focal: {al['optimize_focal']})",
               f"- bundle-adjustment refinement ({rf.get('intrinsics', '')}): "

@@ -209,13 +209,23 @@ def resolve_intrinsics(views: list[InputView], scene_dir: Path | None, opts: Rec
             raise UserError(f"{file}: {v.name}: {exc}") from None
         v.source, v.confidence = entry["source"], entry["confidence"]
     if todo:
+        # calibrate every image; those with given intrinsics anchor the multi-view estimate
+        anchors = {v.name: v.intrinsics for v in views if v.intrinsics is not None}
         try:
             from calib import calibrate
-            results = calibrate([v.path for v in todo], method=opts.calib_method)
+
+            if anchors:
+                all_res = calibrate([v.path for v in views], method=opts.calib_method, known=anchors)
+                by_name = {v.name: r for v, r in zip(views, all_res)}
+                results = [by_name[v.name] for v in todo]
+            else:
+                results = calibrate([v.path for v in todo], method=opts.calib_method)
         except (ImportError, ModuleNotFoundError) as exc:
             raise UserError(
                 f"no intrinsics for {len(todo)} image(s) and the calibration module is not available ({exc}); "
                 "give them in intrinsics.json (see `calibrate`)") from None
+        logger.info("calibrated %d image(s) with method %s: %s", len(todo), opts.calib_method,
+                    ", ".join(f"{v.name}={getattr(r, 'source', '?')}" for v, r in zip(todo, results)))
         for v, res in zip(todo, results):
             cam = getattr(res, "intrinsics", None)
             if cam is None:
@@ -281,7 +291,6 @@ def reconstruct(views: list[InputView], opts: ReconOptions, skipped: dict[str, s
     Raises UserError when no reconstruction is possible (fewer than two views linked by a pair)."""
     import cv2
 
-    from recon.align import global_align
     from recon.pairs import AUTO_COMPLETE_MAX_VIEWS, make_pairs
     from recon.pointmaps import StereoOptions, align_intrinsics, compute_pointmaps, prepare_view
     from recon.refine import depth_scale_corrections, refine_poses
@@ -334,17 +343,14 @@ def reconstruct(views: list[InputView], opts: ReconOptions, skipped: dict[str, s
     align_pairs = _pairs_for_alignment([p for p in pm.pairs if p.i in main_comp and p.j in main_comp], main_comp)
     t0 = time.perf_counter()
     try:
-        with _torch_threads(opts.torch_threads):
-            scene = global_align(align_pairs, align_cams,
-                                 [w.name for w in work], optimize_focal=opts.optimize_focal, device=opts.device,
-                                 seed=opts.seed, max_iters=_align_iters(opts))
+        scene = _align_with_fallbacks(align_pairs, align_cams, [w.name for w in work], opts)
     except ValueError as exc:
-        raise UserError(f"no reconstruction possible: global alignment failed ({exc})") from None
+        if not opts.refine:
+            raise UserError(f"no reconstruction possible: global alignment failed ({exc})") from None
+        logger.warning("global alignment failed (%s); initialising the refinement by incremental "
+                       "registration instead", exc)
+        scene = _incremental_scene(pm, work, sorted(main_comp), align_cams, skipped, str(exc))
     timings["align_s"] = time.perf_counter() - t0
-    bad = [n for n, T in zip(scene.view_names, scene.cam_to_world) if not np.isfinite(np.asarray(T)).all()]
-    if bad:
-        raise UserError(f"no reconstruction possible: the global alignment diverged (non-finite poses for "
-                        f"{', '.join(bad)})")
     for name, reason in scene.skipped.items():
         skipped.setdefault(name, reason)
     name_to_idx = {w.name: k for k, w in enumerate(work)}
@@ -444,6 +450,64 @@ def _torch_threads(n: int | None):
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def _align_with_fallbacks(pairs, cams, names, opts: ReconOptions):
+    """global_align; with --optimize-focal, retried with the initial focal lengths when it fails
+    (the refinement still frees them). ValueError when no finite solution comes out."""
+    try:
+        scene = _align(pairs, cams, names, opts, opts.optimize_focal)
+    except ValueError as exc:
+        if not (opts.optimize_focal and opts.refine):
+            raise
+        logger.warning("global alignment with free focal lengths failed (%s); aligning with the initial "
+                       "focal lengths, the refinement still optimises them", exc)
+        scene = _align(pairs, cams, names, opts, False)
+        scene.info["optimize_focal_fallback"] = str(exc)
+    bad = [n for n, T in zip(scene.view_names, scene.cam_to_world) if not np.isfinite(np.asarray(T)).all()]
+    if bad:
+        raise ValueError(f"the alignment diverged (non-finite poses for {', '.join(bad)})")
+    return scene
+
+
+def _incremental_scene(pm, work, views: list[int], align_cams, skipped: dict[str, str], why: str):
+    """Scene from incremental registration + pose-known depth fusion (the fallback when the
+    global alignment fails); the bundle adjustment then refines it as usual."""
+    from recon.refine import depth_from_pairs, incremental_init
+    from recon.scene import Scene
+
+    inc = incremental_init([w.intrinsics for w in work], pm.features, pm.geometries, views)
+    if len(inc.registered) < 2:
+        raise UserError(f"no reconstruction possible: global alignment failed ({why}) and incremental "
+                        f"registration found no initial pair")
+    for k, reason in inc.reasons.items():
+        skipped.setdefault(work[k].name, f"not registered: {reason}")
+    reg = inc.registered
+    c2w = {k: inc.cam_to_world[k] for k in reg}
+    pairs = [p for p in pm.pairs if p.i in c2w and p.j in c2w]
+    metric = bool(pairs) and all(p.metric for p in pairs)
+    if metric:  # restore metres from the metric pairs' baselines
+        ratios = [np.linalg.norm(p.cam_j_to_cam_i[:3, 3]) / np.linalg.norm(c2w[p.j][:3, 3] - c2w[p.i][:3, 3])
+                  for p in pairs if p.cam_j_to_cam_i is not None]
+        f = float(np.median(ratios)) if ratios else 1.0
+        for k in c2w:
+            c2w[k] = c2w[k].copy()
+            c2w[k][:3, 3] *= f
+    depth, conf, mask = depth_from_pairs(pairs, c2w, {k: align_cams[k] for k in reg})
+    return Scene(view_names=[work[k].name for k in reg], cam_to_world=[c2w[k] for k in reg],
+                 intrinsics=[align_cams[k] for k in reg], depth=[depth[k] for k in reg],
+                 conf=[conf[k] for k in reg], masks=[mask[k] for k in reg], metric=metric,
+                 skipped={work[k].name: skipped[work[k].name] for k in views if k not in c2w},
+                 info={"initialisation": "incremental registration (global alignment failed)",
+                       "alignment_error": why, "incremental": inc.to_json()})
+
+
+def _align(pairs, cams, names, opts: ReconOptions, optimize_focal: bool):
+    from recon.align import global_align
+
+    with _torch_threads(opts.torch_threads):
+        return global_align(pairs, cams, names, optimize_focal=optimize_focal, device=opts.device,
+                            seed=opts.seed, max_iters=_align_iters(opts))
 
 
 def _align_iters(opts: ReconOptions) -> int:

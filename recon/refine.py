@@ -202,7 +202,7 @@ def quiet_pycolmap(level: int = 2) -> None:
 
 
 def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scale_px, max_iterations,
-                   refine_focal=False, num_threads=1):
+                   refine_focal=False, num_threads=1, refine_pp=False):
     import pycolmap
 
     from recon.colmap import c2w_from_rigid, rigid_from_c2w
@@ -220,7 +220,7 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
         point_ids.append(rec.add_point3D(np.asarray(X, np.float64), track, np.zeros(3, np.uint8)))
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = bool(refine_focal)
-    opts.refine_principal_point = False
+    opts.refine_principal_point = bool(refine_pp)
     opts.refine_extra_params = False
     opts.print_summary = False
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
@@ -231,7 +231,7 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
     config = pycolmap.BundleAdjustmentConfig()
     for v in used_views:
         config.add_image(v + 1)
-        if not refine_focal:
+        if not (refine_focal or refine_pp):
             config.set_constant_cam_intrinsics(v + 1)
     for pid in point_ids:
         config.add_variable_point(pid)
@@ -246,7 +246,7 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
         new_c2w[v] = c2w_from_rigid(cfw() if callable(cfw) else cfw)
     new_points = np.array([rec.point3D(pid).xyz for pid in point_ids]).reshape(-1, 3)
     new_intr = list(intrinsics)
-    if refine_focal:
+    if refine_focal or refine_pp:
         for v in used_views:
             new_intr[v] = Intrinsics.from_pycolmap(rec.camera(v + 1))
     return new_c2w, new_points, summary, new_intr
@@ -263,6 +263,7 @@ def refine_poses(
     rounds: int = 3,
     max_iterations: int = 100,
     refine_focal: bool = False,
+    refine_principal_point: bool = False,
 ) -> RefineResult:
     """Bundle adjustment with fixed intrinsics over the tracks of the verified pairs.
 
@@ -296,7 +297,8 @@ def refine_poses(
     log: list[dict[str, Any]] = []
     for r, thr in enumerate(thresholds):
         c2w_new, points_new, summary, intrinsics = _bundle_adjust(
-            tracks, points, features, intrinsics, c2w, 1.0, max_iterations, refine_focal)
+            tracks, points, features, intrinsics, c2w, 1.0, max_iterations, refine_focal,
+            refine_pp=refine_principal_point)
         errs = _reprojection_errors(tracks, points_new, features, intrinsics, c2w_new)
         c2w, points = c2w_new, points_new
         # drop bad observations; re-triangulate tracks that lost some
@@ -332,7 +334,8 @@ def refine_poses(
             per_view[int(v)] += 1
     return RefineResult(
         c2w, points, tracks, initial, float(np.mean(flat)) if flat.size else float("nan"),
-        int(flat.size), per_view, log, intrinsics=intrinsics if refine_focal else None,
+        int(flat.size), per_view, log,
+        intrinsics=intrinsics if (refine_focal or refine_principal_point) else None,
     )
 
 
@@ -430,3 +433,160 @@ def fused_point_cloud(
         sel.sort()
         pts, cols, src = pts[sel], cols[sel], src[sel]
     return pts, cols, src
+
+
+# --------------------------------------------------------------------------------------------
+# fallback initialisation (when the global alignment cannot place every view)
+# --------------------------------------------------------------------------------------------
+@dataclass
+class IncrementalInit:
+    """Poses from incremental registration. cam_to_world[k] is None for unregistered views;
+    `reasons` says why a view could not be registered."""
+
+    cam_to_world: list[np.ndarray | None]
+    registered: list[int]
+    reasons: dict[int, str] = field(default_factory=dict)
+    seed_pair: tuple[int, int] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"registered": self.registered, "seed_pair": self.seed_pair,
+                "unregistered": {str(k): v for k, v in self.reasons.items()}}
+
+
+def _restrict(tracks: Sequence[np.ndarray], allowed: set[int]) -> list[np.ndarray]:
+    out = []
+    for tr in tracks:
+        sub = tr[np.isin(tr[:, 0], list(allowed))]
+        if len(sub) >= 2:
+            out.append(sub)
+    return out
+
+
+def incremental_init(
+    intrinsics: Sequence[Intrinsics],
+    features: Sequence[Features],
+    geometries: Mapping[tuple[int, int], TwoViewGeometry],
+    views: Sequence[int] | None = None,
+    min_pnp_inliers: int = 15,
+    pnp_error_px: float = 4.0,
+) -> IncrementalInit:
+    """Classic incremental registration with fixed intrinsics, used as the bundle adjustment's
+    initialisation when the global alignment fails: the verified pair with the most inliers
+    (weighted by triangulation angle) fixes two cameras (unit baseline), its tracks are
+    triangulated, then each further view is registered by PnP RANSAC (OpenCV SQPnP) on the
+    tracks it shares with the model, and new tracks are triangulated."""
+    import cv2
+
+    n = len(intrinsics)
+    allowed = set(range(n) if views is None else views)
+    tracks = build_tracks(n, geometries, sorted(allowed))
+    c2w: list[np.ndarray | None] = [None] * n
+    ok = [(k, g) for k, g in geometries.items() if g.ok and k[0] in allowed and k[1] in allowed]
+    if not ok:
+        return IncrementalInit(c2w, [], {v: "no verified pair" for v in allowed})
+    (a, b), g = max(ok, key=lambda kg: kg[1].num_inliers * min(1.0, kg[1].median_tri_angle_deg / 5.0))
+    c2w[a] = np.eye(4)
+    c2w[b] = g.cam2_to_cam1
+    reg = {a, b}
+    reasons: dict[int, str] = {}
+    while True:
+        sub = _restrict(tracks, reg)
+        kept, pts = triangulate_tracks(sub, features, intrinsics, [T if T is not None else np.eye(4) for T in c2w],
+                                       max_error_px=pnp_error_px, min_angle_deg=0.5)
+        # 3-D point of each (view, keypoint) observation of a triangulated track
+        point_of: dict[tuple[int, int], np.ndarray] = {}
+        for tr_sub, X in zip(kept, pts):
+            for v, kp in tr_sub:
+                point_of[(int(v), int(kp))] = X
+        lookup: dict[int, list[tuple[int, np.ndarray]]] = {}
+        for tr in tracks:
+            key = None
+            for v, kp in tr:
+                if (int(v), int(kp)) in point_of:
+                    key = (int(v), int(kp))
+                    break
+            if key is None:
+                continue
+            X = point_of[key]
+            for v, kp in tr:
+                if int(v) not in reg and int(v) in allowed:
+                    lookup.setdefault(int(v), []).append((int(kp), X))
+        candidates = sorted(lookup.items(), key=lambda kv: -len(kv[1]))
+        if not candidates:
+            for v in allowed - reg:
+                reasons.setdefault(v, "shares no triangulated track with the registered views")
+            break
+        v, corr = candidates[0]
+        if len(corr) < max(6, min_pnp_inliers):
+            for u, c in candidates:
+                reasons[u] = f"only {len(c)} 2D-3D correspondences"
+            break
+        obj = np.array([X for _, X in corr], dtype=np.float64)
+        img = features[v].keypoints[[kp for kp, _ in corr]].astype(np.float64)
+        K = intrinsics[v].K
+        try:
+            found, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=2000,
+                                                        reprojectionError=pnp_error_px, confidence=0.9999,
+                                                        flags=cv2.SOLVEPNP_SQPNP)
+        except cv2.error as exc:
+            found, inl = False, None
+            logger.debug("PnP failed for view %d: %s", v, exc)
+        if not found or inl is None or len(inl) < min_pnp_inliers:
+            reasons[v] = f"PnP found {0 if inl is None else len(inl)} inliers (< {min_pnp_inliers})"
+            for u, _ in candidates[1:]:
+                reasons.setdefault(u, "not reached before registration stopped")
+            break
+        idx = inl.reshape(-1)
+        rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], K, None, rvec, tvec)
+        R, _ = cv2.Rodrigues(rvec)
+        T = np.eye(4)
+        T[:3, :3] = R.T
+        T[:3, 3] = (-R.T @ tvec).reshape(3)
+        c2w[v] = T
+        reg.add(v)
+        reasons.pop(v, None)
+        if reg == allowed:
+            break
+    return IncrementalInit(c2w, sorted(reg), {k: r for k, r in reasons.items() if k not in reg}, (a, b))
+
+
+def depth_from_pairs(
+    pairs: Sequence[Any], cam_to_world: Mapping[int, np.ndarray], intrinsics: Mapping[int, Intrinsics],
+    min_conf: float = 3.0,
+) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """Per-view depth from the pairwise pointmaps once the poses are known (fallback for the
+    global alignment): each pair's points are scaled by the ratio of the known camera distance
+    to the pair's own baseline, view j's points are moved into camera j with the pair's relative
+    pose, and the candidates of a pixel are fused by their median. Returns (depth, conf, mask)
+    dicts keyed by view index, at the pointmaps' resolution."""
+    cand: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for p in pairs:
+        if p.i not in cam_to_world or p.j not in cam_to_world or p.cam_j_to_cam_i is None:
+            continue
+        base = float(np.linalg.norm(p.cam_j_to_cam_i[:3, 3]))
+        dist = float(np.linalg.norm(cam_to_world[p.j][:3, 3] - cam_to_world[p.i][:3, 3]))
+        if base <= 0 or dist <= 0:
+            continue
+        s = dist / base
+        zi = np.where(p.valid_i, p.points_i_in_i[..., 2] * s, 0.0)
+        Tji = np.linalg.inv(p.cam_j_to_cam_i)
+        Pj = p.points_j_in_i.reshape(-1, 3) @ Tji[:3, :3].T + Tji[:3, 3]
+        zj = np.where(p.valid_j, Pj[:, 2].reshape(p.valid_j.shape) * s, 0.0)
+        cand.setdefault(p.i, []).append((zi.astype(np.float32), np.where(p.valid_i, p.conf_i, 0.0)))
+        cand.setdefault(p.j, []).append((zj.astype(np.float32), np.where(p.valid_j, p.conf_j, 0.0)))
+    depth, conf, mask = {}, {}, {}
+    for v, cam in intrinsics.items():
+        if v not in cand:
+            depth[v] = np.zeros((cam.height, cam.width), np.float32)
+            conf[v] = np.zeros_like(depth[v])
+            mask[v] = np.zeros(depth[v].shape, bool)
+            continue
+        Z = np.stack([z for z, _ in cand[v]])
+        C = np.stack([c for _, c in cand[v]])
+        Zm = np.where(Z > 0, Z, np.nan)
+        with np.errstate(all="ignore"):
+            d = np.nanmedian(Zm, axis=0) if len(Z) > 1 else Zm[0]
+        d = np.nan_to_num(d, nan=0.0).astype(np.float32)
+        c = C.max(0).astype(np.float32)
+        depth[v], conf[v], mask[v] = d, c, (d > 0) & (c > min_conf)
+    return depth, conf, mask

@@ -42,6 +42,38 @@ def test_given_file_wins_and_is_rescaled(tmp_path):
     assert any("rescaled" in note for note in r.notes)
 
 
+def test_single_image_multiview_falls_back_with_a_reason():
+    blank = np.full((96, 128, 3), 0.5, np.float32)
+    [r] = calibrate([blank], method="multiview")
+    assert r.source == "prior" and "two overlapping images" in r.candidates["multiview"]["note"]
+    assert any("could not calibrate" in note for note in r.notes)
+
+
+def test_vanishing_method_on_a_line_drawing():
+    from calib.bundle import so3_exp
+    from calib.camera import Intrinsics as K
+    from tests.test_vanishing import render_manhattan
+
+    cam = K(700.0, 700.0, 330.0, 250.0, 640, 480)
+    img = render_manhattan(cam, so3_exp(np.array([0.35, 0.5, 0.1])))
+    [r] = calibrate([img], method="vanishing")
+    assert r.source == "vanishing" and abs(r.intrinsics.fx - 700) / 700 < 0.01 and r.confidence > 0.5
+    assert set(r.candidates) == {"vanishing", "prior"}
+
+
+def test_multiview_chain_records_candidates(shared_datasets):
+    from calib.multiview import MultiViewOptions
+    from pipelines.datasets import load_herzjesu
+
+    views = load_herzjesu().views[:3]
+    results = calibrate([v.path for v in views], multiview_options=MultiViewOptions(max_side=800, max_features=2000),
+                        max_side=800)
+    for r, v in zip(results, views):
+        assert r.source == "multiview" and abs(r.intrinsics.fx - v.intrinsics.fx) / v.intrinsics.fx < 0.02
+        assert {"multiview", "vanishing", "prior"} <= set(r.candidates)
+        assert r.candidates["multiview"]["intrinsics"]["fx"] == r.intrinsics.fx
+
+
 def test_exif_before_geometry(shared_datasets):
     path = shared_datasets / "exif_samples" / "sceaux_castle" / "images" / "100_7100.JPG"
     [r] = calibrate([path])

@@ -14,7 +14,8 @@ def test_pattern_set_to_json(shared_datasets, tmp_path, capsys):
     out = tmp_path / "intrinsics.json"
     assert main([str(shared_datasets / "opencv_chessboard_left"), "--method", "pattern", "-o", str(out), "-q"]) == 0
     table = capsys.readouterr().out
-    assert "| left01.jpg | 536.07 |" in table and "pattern" in table
+    assert "| left01.jpg | 534.13 |" in table and "pattern" in table
+    assert "| left02.jpg | 534.13 |" in table  # its board was dropped as an outlier view; same camera
     data = json.loads(out.read_text())
     assert len(data) == 13 and data["left01.jpg"]["source"] == "pattern"
     assert set(data["left01.jpg"]) == {"fx", "fy", "cx", "cy", "width", "height", "source", "confidence"}

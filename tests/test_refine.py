@@ -105,3 +105,42 @@ def test_fused_cloud_keeps_consistent_pixels_only():
     assert (src[:, 0] == 1).sum() == 48 * (64 - 16)
     assert src[src[:, 0] == 1, 2].min() == 10
     assert (cols == 128).all()
+
+
+def test_incremental_init_registers_every_view():
+    from recon.refine import incremental_init
+
+    X, cams, poses, feats, geos = _synthetic(n_views=5, noise_px=0.2)
+    # two-view geometry of the pairs, as estimate_two_view would give (unit baseline)
+    for (a, b), g in geos.items():
+        T = np.linalg.inv(poses[b]) @ poses[a]  # camera a -> camera b
+        g.R, g.t = T[:3, :3], T[:3, 3] / np.linalg.norm(T[:3, 3])
+        g.median_tri_angle_deg = 5.0
+    inc = incremental_init(cams, feats, geos)
+    assert inc.registered == [0, 1, 2, 3, 4] and not inc.reasons
+    est = [inc.cam_to_world[k] for k in range(5)]
+    assert pose_error_report(est, poses).max_rel_rot_deg < 0.2
+    res = refine_poses(est, cams, feats, geos)
+    assert pose_error_report(res.cam_to_world, poses).max_rel_rot_deg < 0.05
+
+
+def test_depth_from_pairs_with_known_poses():
+    from recon.refine import depth_from_pairs
+    from recon.scene import PairPrediction
+
+    cam = Intrinsics.centred(100.0, 32, 24)
+    Ti, Tj = np.eye(4), look_at([2.0, 0, 0], [2.0, 0, 10])
+    rays = cam.pixel_rays()
+    Xi = (rays * 4.0).astype(np.float32)  # a plane at z = 4 in the world (metres)
+    Xj_cam = rays * 4.0
+    T_j_to_i = np.linalg.inv(Ti) @ Tj
+    Xj_in_i = Xj_cam @ T_j_to_i[:3, :3].T + T_j_to_i[:3, 3]
+    s = 0.25  # the pair works at an arbitrary scale (baseline 0.5 instead of 2)
+    T_unit = T_j_to_i.copy()
+    T_unit[:3, 3] *= s
+    ones = np.ones((24, 32), np.float32) * 5
+    p = PairPrediction(0, 1, Xi * s, (Xj_in_i * s).astype(np.float32), ones, ones, ones > 0, ones > 0,
+                       cam, cam, cam_j_to_cam_i=T_unit)
+    depth, conf, mask = depth_from_pairs([p], {0: Ti, 1: Tj}, {0: cam, 1: cam})
+    assert np.allclose(depth[0], 4.0, atol=1e-5) and np.allclose(depth[1], 4.0, atol=1e-5)
+    assert mask[0].all() and conf[1].max() == 5

@@ -247,3 +247,28 @@ def test_intrinsics_from_the_calibrate_chain(tmp_path, monkeypatch):
     rep = json.loads((out / "report.json").read_text())
     assert all(v["intrinsics_confidence"] == 0.7 for v in rep["images"].values())
     assert rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.3
+
+
+def test_free_focal_alignment_failure_falls_back(tmp_path, monkeypatch):
+    """--optimize-focal: when the alignment cannot work with free focal lengths, it is redone with
+    the initial ones and the bundle adjustment still frees them."""
+    import pipelines.run_sparse_recon as mod
+
+    scene = write_scene(tmp_path / "s", n=3)
+    real = mod._align
+    seen = []
+
+    def flaky(pairs, cams, names, opts, optimize_focal):
+        seen.append(optimize_focal)
+        if optimize_focal:
+            raise ValueError("initialisation failed: cannot place views [0]")
+        return real(pairs, cams, names, opts, optimize_focal)
+
+    monkeypatch.setattr(mod, "_align", flaky)
+    out = tmp_path / "out"
+    assert main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "160", "--optimize-focal"]) == 0
+    assert seen == [True, False]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["refinement"]["intrinsics"].startswith("focal lengths refined")
+    assert all(v["intrinsics_source"] == "given+optimized" for v in rep["images"].values())
+    assert rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.5

@@ -1,0 +1,103 @@
+"""Multi-view self-calibration: real Herz-Jesu views against ground truth (a small fast set and the
+issue's targets, slow), known cameras as anchors, and bad input (one image, blank or unrelated
+images) reported with a reason instead of an answer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calib.metrics import intrinsics_errors
+from calib.multiview import MultiViewOptions, calibrate_multiview
+
+FAST = MultiViewOptions(max_side=800, max_features=2000)
+
+
+@pytest.fixture(scope="module")
+def herzjesu(shared_datasets):
+    from pipelines.datasets import load_herzjesu
+
+    return load_herzjesu()
+
+
+def test_three_downscaled_views(herzjesu):
+    views = herzjesu.views[:3]
+    res = calibrate_multiview([v.path for v in views], FAST)
+    assert not res.unconstrained
+    for k, view in enumerate(views):
+        est = res.intrinsics[k]
+        assert (est.width, est.height) == (3072, 2048)  # answered in the input frame
+        assert intrinsics_errors(est, view.intrinsics).e_f < 0.02
+        assert 0.0 < res.confidence[k] <= 1.0 and np.isfinite(res.focal_sigma_rel[k])
+        assert res.cam_from_world[k].shape == (4, 4)
+    assert res.stats["n_points"] > 200 and res.stats["rms_px"] < 1.0
+    assert len(res.pair_focals[0]) >= 1  # the Bougnoux estimates are reported
+
+
+def test_known_camera_anchors_the_others(herzjesu):
+    views = herzjesu.views[:3]
+    known = {1: views[1].intrinsics}
+    res = calibrate_multiview([v.path for v in views], FAST, known=known)
+    assert res.intrinsics[1] == views[1].intrinsics and res.confidence[1] == 1.0
+    for k in (0, 2):
+        assert intrinsics_errors(res.intrinsics[k], views[k].intrinsics).e_f < 0.03
+
+
+def test_single_image_is_not_constrained(herzjesu):
+    res = calibrate_multiview([herzjesu.views[0].path], FAST)
+    assert res.intrinsics == [None] and "at least two" in res.unconstrained[0]
+
+
+def test_blank_and_unrelated_images_get_reasons(herzjesu, shared_datasets):
+    blank = np.full((400, 600, 3), 0.4, np.float32)
+    res = calibrate_multiview([blank, blank.copy()], FAST)
+    assert res.intrinsics == [None, None]
+    assert all("features" in res.unconstrained[k] for k in (0, 1))
+    board = shared_datasets / "opencv_chessboard_left" / "left01.jpg"
+    res = calibrate_multiview([herzjesu.views[0].path, board], FAST)
+    assert res.intrinsics == [None, None]
+    assert all("verified matches" in res.unconstrained[k] or "features" in res.unconstrained[k] for k in (0, 1))
+
+
+def test_to_json(herzjesu):
+    import json
+
+    res = calibrate_multiview([herzjesu.views[0].path, np.zeros((50, 50))], FAST)
+    data = json.loads(json.dumps(res.to_json()))
+    assert data["intrinsics"] == [None, None] and set(data["unconstrained"]) == {"0", "1"}
+
+
+# --- the issue's targets (slow) ------------------------------------------------------------------
+def _errors(ds, res):
+    out = []
+    for k, view in enumerate(ds.views):
+        assert res.intrinsics[k] is not None, res.unconstrained.get(k)
+        out.append(intrinsics_errors(res.intrinsics[k], view.intrinsics))
+    return out
+
+
+@pytest.mark.slow
+def test_target_original_eight_views(herzjesu):
+    errs = _errors(herzjesu, calibrate_multiview([v.path for v in herzjesu.views]))
+    assert max(e.e_f for e in errs) <= 0.01
+
+
+@pytest.mark.slow
+def test_target_centred_zoom_four_views(herzjesu, tmp_path):
+    from pipelines.datasets import zoom_dataset
+
+    ds = zoom_dataset(herzjesu, tmp_path, mode="centre", seed=0, views=[0, 1, 2, 3], max_side=1600)
+    errs = _errors(ds, calibrate_multiview([v.path for v in ds.views]))
+    assert max(e.e_f for e in errs) <= 0.03
+
+
+@pytest.mark.slow
+def test_target_random_point_zoom_four_views(herzjesu, tmp_path):
+    from pipelines.datasets import zoom_dataset
+
+    ds = zoom_dataset(herzjesu, tmp_path, mode="random", seed=0, views=[0, 1, 2, 3], max_side=1600)
+    res = calibrate_multiview([v.path for v in ds.views])
+    errs = _errors(ds, res)
+    assert max(e.e_f for e in errs) <= 0.05
+    assert max(e.e_b for e in errs) <= 0.05
+    assert any(res.principal_point_estimated)
