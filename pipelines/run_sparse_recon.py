@@ -365,18 +365,26 @@ def reconstruct(views: list[InputView], opts: ReconOptions, skipped: dict[str, s
             feat_cams[k] = scene_intr[k].resized_to(work[k].intrinsics.width, work[k].intrinsics.height)
     refine_res = None
     final = dict(aligned)
+    # a field-of-view prior is a guess, not a cue: those views' focal length and principal point
+    # are refined (the others stay fixed)
+    guessed = [k for k in recon_idx if views[k].source.split("+")[0] == "prior" and not opts.optimize_focal]
+    if guessed:
+        logger.info("intrinsics of %s are a prior guess: refined in the bundle adjustment",
+                    ", ".join(views[k].name for k in guessed))
+    changed: set[int] = set()
     if opts.refine and len(recon_idx) >= 2:
         t0 = time.perf_counter()
         init = [aligned.get(k, np.eye(4)) for k in range(len(work))]
         refine_res = refine_poses(init, feat_cams, pm.features, pm.geometries, views=recon_idx,
-                                  refine_focal=opts.optimize_focal)
+                                  refine_focal=opts.optimize_focal, free_intrinsics_views=guessed)
         timings["refine_s"] = time.perf_counter() - t0
         if refine_res.ok:
             for k in recon_idx:
                 final[k] = refine_res.cam_to_world[k]
-            if opts.optimize_focal and refine_res.intrinsics is not None:
-                for k in recon_idx:
+            if refine_res.intrinsics is not None:
+                for k in (recon_idx if opts.optimize_focal else guessed):
                     feat_cams[k] = refine_res.intrinsics[k]
+                    changed.add(k)
                     scene_intr[k] = feat_cams[k].resized_to(scene_intr[k].width, scene_intr[k].height)
             scales = depth_scale_corrections(
                 [scene.depth[o] for o in order], [scene_intr[k] for k in recon_idx],
@@ -401,12 +409,12 @@ def reconstruct(views: list[InputView], opts: ReconOptions, skipped: dict[str, s
         loss=scene.loss,
         info=scene.info,
     )
-    # full-resolution intrinsics (estimated focal lengths flow back when optimised)
-    if opts.optimize_focal:
-        for k in recon_idx:
+    # full-resolution intrinsics (estimated values flow back where they were optimised)
+    for k in recon_idx:
+        if opts.optimize_focal or k in changed:
             h, w = views[k].rgb.shape[:2]
             views[k].intrinsics = scene_intr[k].resized_to(w, h)
-            views[k].source = f"{views[k].source}+optimized"
+            views[k].source = f"{views[k].source}+{'optimized' if opts.optimize_focal else 'refined'}"
     align_images = []
     for k, o in zip(recon_idx, order):
         cam = scene_out.intrinsics[recon_idx.index(k)]

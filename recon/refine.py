@@ -13,6 +13,7 @@ resolution of the features (the working resolution).
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
@@ -156,7 +157,8 @@ class RefineResult:
     rounds: list[dict[str, Any]] = field(default_factory=list)
     ok: bool = True
     message: str = ""
-    intrinsics: list[Intrinsics] | None = None  # refined intrinsics (only with refine_focal)
+    intrinsics: list[Intrinsics] | None = None  # refined intrinsics (when any were freed)
+    free_views: list[int] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -168,8 +170,10 @@ class RefineResult:
             "initial_mean_reprojection_error_px": self.initial_error_px,
             "final_mean_reprojection_error_px": self.final_error_px,
             "rounds": self.rounds,
-            "intrinsics": ("focal lengths refined, principal points fixed" if self.intrinsics is not None
-                           else "fixed (focal lengths and principal points not refined)"),
+            "intrinsics": ("fixed (focal lengths and principal points not refined)" if self.intrinsics is None
+                           else "focal lengths refined, principal points fixed" if not self.free_views
+                           else f"fixed, except views {sorted(self.free_views)} (guessed intrinsics: focal "
+                                "and principal point refined)"),
         }
 
 
@@ -202,7 +206,7 @@ def quiet_pycolmap(level: int = 2) -> None:
 
 
 def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scale_px, max_iterations,
-                   refine_focal=False, num_threads=1, refine_pp=False):
+                   refine_focal=False, num_threads=1, refine_pp=False, free_views=frozenset()):
     import pycolmap
 
     from recon.colmap import c2w_from_rigid, rigid_from_c2w
@@ -219,8 +223,8 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
         track = pycolmap.Track([pycolmap.TrackElement(int(v) + 1, int(k)) for v, k in tr])
         point_ids.append(rec.add_point3D(np.asarray(X, np.float64), track, np.zeros(3, np.uint8)))
     opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length = bool(refine_focal)
-    opts.refine_principal_point = bool(refine_pp)
+    opts.refine_focal_length = bool(refine_focal or free_views)
+    opts.refine_principal_point = bool(refine_pp or free_views)
     opts.refine_extra_params = False
     opts.print_summary = False
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
@@ -231,7 +235,7 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
     config = pycolmap.BundleAdjustmentConfig()
     for v in used_views:
         config.add_image(v + 1)
-        if not (refine_focal or refine_pp):
+        if not (refine_focal or refine_pp or v in free_views):
             config.set_constant_cam_intrinsics(v + 1)
     for pid in point_ids:
         config.add_variable_point(pid)
@@ -246,7 +250,7 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
         new_c2w[v] = c2w_from_rigid(cfw() if callable(cfw) else cfw)
     new_points = np.array([rec.point3D(pid).xyz for pid in point_ids]).reshape(-1, 3)
     new_intr = list(intrinsics)
-    if refine_focal or refine_pp:
+    if refine_focal or refine_pp or free_views:
         for v in used_views:
             new_intr[v] = Intrinsics.from_pycolmap(rec.camera(v + 1))
     return new_c2w, new_points, summary, new_intr
@@ -264,6 +268,7 @@ def refine_poses(
     max_iterations: int = 100,
     refine_focal: bool = False,
     refine_principal_point: bool = False,
+    free_intrinsics_views: Sequence[int] = (),
 ) -> RefineResult:
     """Bundle adjustment with fixed intrinsics over the tracks of the verified pairs.
 
@@ -271,7 +276,9 @@ def refine_poses(
     intrinsics: at the features' resolution; views: the indices to refine (others are kept as
     they are and get no observations). Observation thresholds shrink from `init_max_error_px`
     to `final_max_error_px` over the rounds. `refine_focal` frees the focal lengths (the "no
-    intrinsic cue" setting); principal points always stay fixed.
+    intrinsic cue" setting); principal points stay fixed unless `refine_principal_point`.
+    `free_intrinsics_views`: views whose focal lengths AND principal point are refined while the
+    others stay fixed (for intrinsics that are only a guess, e.g. the field-of-view prior).
     """
     quiet_pycolmap()
     intrinsics = list(intrinsics)
@@ -298,7 +305,7 @@ def refine_poses(
     for r, thr in enumerate(thresholds):
         c2w_new, points_new, summary, intrinsics = _bundle_adjust(
             tracks, points, features, intrinsics, c2w, 1.0, max_iterations, refine_focal,
-            refine_pp=refine_principal_point)
+            refine_pp=refine_principal_point, free_views=frozenset(int(v) for v in free_intrinsics_views))
         errs = _reprojection_errors(tracks, points_new, features, intrinsics, c2w_new)
         c2w, points = c2w_new, points_new
         # drop bad observations; re-triangulate tracks that lost some
@@ -334,8 +341,8 @@ def refine_poses(
             per_view[int(v)] += 1
     return RefineResult(
         c2w, points, tracks, initial, float(np.mean(flat)) if flat.size else float("nan"),
-        int(flat.size), per_view, log,
-        intrinsics=intrinsics if (refine_focal or refine_principal_point) else None,
+        int(flat.size), per_view, log, free_views=sorted(int(v) for v in free_intrinsics_views),
+        intrinsics=intrinsics if (refine_focal or refine_principal_point or len(free_intrinsics_views)) else None,
     )
 
 
@@ -584,7 +591,8 @@ def depth_from_pairs(
         Z = np.stack([z for z, _ in cand[v]])
         C = np.stack([c for _, c in cand[v]])
         Zm = np.where(Z > 0, Z, np.nan)
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels -> NaN -> 0 below
             d = np.nanmedian(Zm, axis=0) if len(Z) > 1 else Zm[0]
         d = np.nan_to_num(d, nan=0.0).astype(np.float32)
         c = C.max(0).astype(np.float32)

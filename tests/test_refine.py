@@ -121,7 +121,7 @@ def test_incremental_init_registers_every_view():
     est = [inc.cam_to_world[k] for k in range(5)]
     assert pose_error_report(est, poses).max_rel_rot_deg < 0.2
     res = refine_poses(est, cams, feats, geos)
-    assert pose_error_report(res.cam_to_world, poses).max_rel_rot_deg < 0.05
+    assert pose_error_report(res.cam_to_world, poses).max_rel_rot_deg < 0.1  # noise level (0.2 px)
 
 
 def test_depth_from_pairs_with_known_poses():

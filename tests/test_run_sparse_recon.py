@@ -272,3 +272,62 @@ def test_free_focal_alignment_failure_falls_back(tmp_path, monkeypatch):
     assert rep["refinement"]["intrinsics"].startswith("focal lengths refined")
     assert all(v["intrinsics_source"] == "given+optimized" for v in rep["images"].values())
     assert rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.5
+
+
+def test_prior_guess_intrinsics_are_refined(tmp_path, monkeypatch):
+    """A view whose intrinsics are only the field-of-view prior (a guess) has its focal length and
+    principal point refined while the calibrated views stay fixed."""
+    import calib
+    from calib.camera import Intrinsics
+
+    scene = write_scene(tmp_path / "s", n=4, with_intrinsics=False)
+    gt = json.loads((scene / "gt" / "cameras.json").read_text())["images"]
+
+    class Result:
+        def __init__(self, cam, source):
+            self.intrinsics, self.source, self.confidence = cam, source, 0.05 if source == "prior" else 0.8
+
+    def fake_calibrate(images, method="auto", **kw):
+        out = []
+        for p in images:
+            k = Intrinsics.from_dict(gt[Path(p).name]["intrinsics"])
+            if Path(p).name == "view_2.png":
+                out.append(Result(Intrinsics.centred(k.fx * 1.2, k.width, k.height), "prior"))
+            else:
+                out.append(Result(k, "multiview"))
+        return out
+
+    monkeypatch.setattr(calib, "calibrate", fake_calibrate)
+    out = tmp_path / "out"
+    assert main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "160"]) == 0
+    cams = json.loads((out / "cameras.json").read_text())["images"]
+    assert cams["view_2.png"]["source"] == "prior+refined" and cams["view_0.png"]["source"] == "multiview"
+    true2 = Intrinsics.from_dict(gt["view_2.png"]["intrinsics"])
+    got2 = Intrinsics.from_dict(cams["view_2.png"]["intrinsics"])
+    assert abs(got2.fx / true2.fx - 1) < 0.03  # from +20 % back to the truth
+    assert Intrinsics.from_dict(cams["view_0.png"]["intrinsics"]) == Intrinsics.from_dict(gt["view_0.png"]["intrinsics"])
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.5
+    assert "guessed intrinsics" in rep["refinement"]["intrinsics"]
+
+
+def test_alignment_failure_falls_back_to_incremental_registration(tmp_path, monkeypatch):
+    import pipelines.run_sparse_recon as mod
+
+    scene = write_scene(tmp_path / "s", n=4)
+
+    def broken(*args, **kwargs):
+        raise ValueError("initialisation failed: cannot place views [1]")
+
+    monkeypatch.setattr(mod, "_align", broken)
+    out = tmp_path / "out"
+    assert main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "160"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["num_reconstructed"] == 4
+    assert rep["alignment"]["initialisation"].startswith("incremental registration")
+    assert "cannot place views" in rep["alignment"]["note"]
+    pe = rep["ground_truth"]["poses"]
+    assert pe["max_rel_rot_deg"] < 0.3 and pe["max_centre_err_pct"] < 1.0
+    assert rep["ground_truth"]["relative_distance"]["median_rel_dist_err"] < 0.03  # fused depth is sane
+    # with --no-refine there is no fallback: a clear error
+    assert main([str(scene), "-o", str(tmp_path / "o2"), "-q", "--no-refine"]) == 2
