@@ -2,10 +2,13 @@
 
 The automatic chain, per image, takes the first source that answers:
 given intrinsics (a file or `known`) > EXIF > DM-Calib (only when weights are configured) >
-multi-view self-calibration (when >= 2 images overlap; images already resolved anchor it) >
-vanishing points (when two or more orthogonal directions are found) > a field-of-view prior
-(always flagged as a guess). Each result records its source, a confidence in [0, 1] and the
-values of every other candidate that was computed.
+multi-view self-calibration (when >= 2 images overlap; images already resolved anchor it; taken
+when its confidence >= 0.2) > vanishing points (two or more orthogonal directions, confidence >= 0.3)
+> a field-of-view prior (`calib.prior`, always flagged as a guess). Each result records its source,
+a confidence in [0, 1] and the values of every other candidate that was computed (in "auto" the
+vanishing-point estimate of every image is computed as a cross-check: a multi-view focal that
+disagrees with a confident one by more than 30 % keeps its value with half the confidence).
+Intrinsics are in each image's own pixel frame (EXIF orientation applied), OpenCV convention.
 """
 
 from __future__ import annotations

@@ -409,7 +409,8 @@ def intrinsics_covariance(p: BundleProblem) -> np.ndarray:
     S, _ = _schur(p, Hcc, Hcp_obs, Hpp_inv)
     free_full = np.concatenate([free.reshape(-1), np.ones(nM, dtype=bool)])
     Sf = S[np.ix_(free_full, free_full)]
-    if not np.all(np.isfinite(Sf)):
+    if not np.all(np.isfinite(Sf)) or np.max(np.abs(np.diag(Sf)), initial=0.0) > 1e60:
+        # a degenerate reconstruction (points at a camera centre, overflowing Jacobians): no covariance
         return np.full((N, 3, 3), np.inf)
     # Jacobi scaling before the pseudo-inverse: parameters of very different units (radians,
     # pixels, log focal) and the scale gauge (one null direction) are then handled robustly
@@ -433,7 +434,13 @@ def intrinsics_covariance(p: BundleProblem) -> np.ndarray:
     out = np.full((N, 3, 3), np.inf)
     for i in range(N):
         sl = slice(i * CAM_DOF + 6, i * CAM_DOF + 9)
-        out[i] = full[sl, sl]
+        block = full[sl, sl].copy()
+        # a free parameter with no variance left is a numerical artefact, not certainty
+        diag = np.diag(block)
+        bad = ~(np.isfinite(diag) & (diag > 0)) & free[i, 6:9]
+        block[bad, :] = np.inf
+        block[:, bad] = np.inf
+        out[i] = block
     return out
 
 

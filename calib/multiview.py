@@ -55,7 +55,8 @@ class MultiViewOptions:
     f_threshold_px: float = 1.0
     min_pair_inliers: int = 40
     min_features: int = 60
-    max_h_ratio: float = 0.95  # pairs a homography explains this well give no focal
+    max_h_ratio: float = 0.9  # pairs a homography explains this well give no focal
+    max_set_h_ratio: float = 0.85  # ... and a set whose median pair does is planar / a rotation
     reproj_threshold_px: float = 3.0
     min_tri_angle_deg: float = 1.5
     max_ba_points: int = 4000  # final bundle adjustments
@@ -63,6 +64,8 @@ class MultiViewOptions:
     use_lines: bool = True
     estimate_principal_point: bool | None = None  # None: decide per image (Wald test)
     pp_max_sigma: float = 0.1  # principal point kept only if its sigma < this x long side
+    pp_min_views: int = 4  # fewer registered views: principal points stay at the centre (4 is the minimal
+    # count for self-calibrating per-image focal lengths and principal points from points alone)
     pp_min_offset: float = 0.02  # ... and only if it lies this far (x long side) from the centre
     pp_test_chi2: float = 13.8  # chi-square(2) at 0.999: the centre is rejected above this
     min_line_segments: int = 20  # per image, for the Manhattan terms
@@ -625,6 +628,14 @@ def _prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intr
         elif not general[k]:
             unconstrained[k] = ("every image pair it is part of is explained by one homography (a planar scene or "
                                 "a pure rotation): multi-view self-calibration is degenerate")
+    if pairs and float(np.median([pg.h_ratio for pg in pairs])) > opt.max_set_h_ratio:
+        share = float(np.median([pg.h_ratio for pg in pairs]))
+        for k in range(n):
+            if connected[k]:
+                unconstrained[k] = (
+                    f"the image pairs are explained by homographies (median {100 * share:.0f}% of the matches): "
+                    "a planar scene (a calibration board: use the pattern method) or a pure rotation; "
+                    "multi-view self-calibration is degenerate")
     pairs = [pg for pg in pairs if pg.i not in unconstrained and pg.j not in unconstrained]
     connected &= np.array([k not in unconstrained for k in range(n)])
     vanishing: dict[int, Any] = {}
@@ -772,8 +783,21 @@ def _refine(prep: _Prepared, rec: _Reconstruction, reference: int, opt: MultiVie
     n = prep.n
     refine_f = ~prep.known_mask
     refine_c = ~prep.known_mask & rec.registered
-    if opt.estimate_principal_point is False:
+    if opt.estimate_principal_point is False or (
+        opt.estimate_principal_point is None and int(rec.registered.sum()) < opt.pp_min_views
+    ):
         refine_c[:] = False
+    if not refine_c.any():
+        # principal points held: back to the prior (centre) and the cameras re-fitted around it
+        # (robust bundle adjustment first, then outliers and tracks re-evaluated)
+        moved = not np.allclose(rec.c[~prep.known_mask], prep.c0[~prep.known_mask])
+        rec.c[~prep.known_mask] = prep.c0[~prep.known_mask]
+        if moved:
+            prob, regs, tids = rec._ba_problem(refine_c, refine_f, reference, rng)
+            if len(tids) >= 8:
+                solve(prob, max_iterations=40, tol=1e-6)
+                rec._store(prob, regs, tids)
+            rec.retriangulate_all()
     lines = {k: v for k, v in prep.vanishing.items() if v.segments is not None and len(v.segments) >= opt.min_line_segments}
     R_M = _manhattan_frame(rec, lines) if lines and refine_c.any() else None
 
@@ -846,7 +870,15 @@ def _refine(prep: _Prepared, rec: _Reconstruction, reference: int, opt: MultiVie
             except np.linalg.LinAlgError:
                 chi2 = 0.0
             bounded[int(i)] = math.isfinite(sig) and sig < opt.pp_max_sigma * long_side
-            clear = bounded[int(i)] and chi2 > opt.pp_test_chi2 and float(np.linalg.norm(d)) > opt.pp_min_offset * long_side
+            # "clearly off-centre": significant even along the least certain direction (the line
+            # terms' errors are correlated, so a thin covariance ellipse alone is not evidence)
+            offset = float(np.linalg.norm(d))
+            clear = (
+                bounded[int(i)]
+                and chi2 > opt.pp_test_chi2
+                and offset > math.sqrt(opt.pp_test_chi2) * sig
+                and offset > opt.pp_min_offset * long_side
+            )
             decisive |= clear
             logger.debug("image %d: pp offset %s px, sigma %.1f px, chi2 %.1f%s", i, d.round(1), sig, chi2,
                          " (clearly off-centre)" if clear else "")

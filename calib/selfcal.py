@@ -168,6 +168,23 @@ def initial_intrinsics(
             out.append((wts[sel, None] * r / sigma_rot).ravel())
         return np.concatenate(out)
 
+    # Jacobian sparsity (each residual involves one or two images): grouped finite differences
+    from scipy.sparse import lil_matrix
+
+    col = -np.ones(n, dtype=int)
+    col[free] = np.arange(len(free))
+    rows: list[list[int]] = []
+    for q, i in enumerate(line_ids):
+        rows += [[int(i)]] * int(pair_mask[q].sum())
+    rows += [[int(i), int(j)] for i, j in zip(pi, pj)]
+    for k in np.flatnonzero(with_frames):
+        rows += [[int(pi[k]), int(pj[k])]] * 9
+    sparsity = lil_matrix((len(rows), 3 * len(free)), dtype=int)
+    for r, imgs in enumerate(rows):
+        for i in imgs:
+            if col[i] >= 0:
+                sparsity[r, 3 * col[i] : 3 * col[i] + 3] = 1
+
     rng = np.random.default_rng(seed)
     x_base = np.zeros((len(free), 3))
     x_base[:, 0] = np.log(np.asarray(f_start, dtype=np.float64)[free] / scale[free])
@@ -183,8 +200,10 @@ def initial_intrinsics(
     for x0 in starts:
         x0 = np.clip(x0, lower + 1e-6, upper - 1e-6)
         try:
+            # few images: dense exact trust region; more: grouped finite differences with lsmr
+            sparse_kw = {"jac_sparsity": sparsity} if len(free) > 4 else {}
             res = least_squares(residuals, x0, bounds=(lower, upper), loss="cauchy", f_scale=3.0, max_nfev=60,
-                                ftol=1e-6, xtol=1e-6)
+                                ftol=1e-6, xtol=1e-6, **sparse_kw)
         except (np.linalg.LinAlgError, ValueError):
             continue
         if best is None or res.cost < best.cost:

@@ -205,5 +205,7 @@ def verify_pair(
     F, inl = estimate_fundamental(x1, x2, threshold_px, seed)
     if F is None or inl.sum() < min_inliers:
         return None
-    h_ratio = homography_inlier_ratio(x1[inl], x2[inl], 2.0 * threshold_px, seed)
+    # a homography within 0.25 % of the image diagonal: parallax too small for F to be meaningful
+    diag = float(np.hypot(fa.width, fa.height))
+    h_ratio = homography_inlier_ratio(x1[inl], x2[inl], max(2.0 * threshold_px, 0.0025 * diag), seed)
     return PairGeometry(i, j, matches[inl], F, len(matches), h_ratio)

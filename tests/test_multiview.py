@@ -34,6 +34,14 @@ def test_three_downscaled_views(herzjesu):
     assert len(res.pair_focals[0]) >= 1  # the Bougnoux estimates are reported
 
 
+def test_two_views_suffice(herzjesu):
+    views = [herzjesu.views[2], herzjesu.views[5]]
+    res = calibrate_multiview([v.path for v in views], MultiViewOptions(max_side=1200, max_features=3000))
+    for k, view in enumerate(views):
+        assert intrinsics_errors(res.intrinsics[k], view.intrinsics).e_f < 0.03
+        assert not res.principal_point_estimated[k]  # fewer than 4 views: the centre is kept
+
+
 def test_known_camera_anchors_the_others(herzjesu):
     views = herzjesu.views[:3]
     known = {1: views[1].intrinsics}
