@@ -158,8 +158,8 @@ def bench_one(name: str, seed: int, args, rows: list[str]) -> list[dict[str, Any
                 rec.update(_errors(est, gt))
                 if before:
                     rec["before_refinement"] = _errors(before, gt)
-            except (UserError, ValueError, RuntimeError) as exc:
-                rec.update({"registered": 0, "ok": False, "message": str(exc)})
+            except Exception as exc:  # noqa: BLE001 - one failing run must not end the benchmark
+                rec.update({"registered": 0, "ok": False, "message": f"{type(exc).__name__}: {exc}"})
             rec["n_views"] = len(idx)
             rec["seconds"] = time.perf_counter() - t0
             logger.info("%s seed %d %s: %s", name, seed, ROWS[row],

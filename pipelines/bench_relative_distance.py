@@ -171,8 +171,8 @@ def bench_one(name: str, seed: int, args, rows: list[str]) -> list[dict[str, Any
                         rec["dense"] = _measure(*dense, seed)
                 rec["sparse"] = _measure(e, g, seed)
                 rec["ok"] = rec["sparse"] is not None
-            except (UserError, ValueError, RuntimeError) as exc:
-                rec.update({"ok": False, "registered": 0, "message": str(exc)})
+            except Exception as exc:  # noqa: BLE001 - one failing run must not end the benchmark
+                rec.update({"ok": False, "registered": 0, "message": f"{type(exc).__name__}: {exc}"})
             rec["seconds"] = time.perf_counter() - t0
             logger.info("%s seed %d %s: %s", name, seed, ROWS[row],
                         f"sparse median rel. distance error {rec['sparse']['median_rel_dist_err']:.4f}"

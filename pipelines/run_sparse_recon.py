@@ -349,7 +349,8 @@ def reconstruct(views: list[InputView], opts: ReconOptions, skipped: dict[str, s
             raise UserError(f"no reconstruction possible: global alignment failed ({exc})") from None
         logger.warning("global alignment failed (%s); initialising the refinement by incremental "
                        "registration instead", exc)
-        scene = _incremental_scene(pm, work, sorted(main_comp), align_cams, skipped, str(exc))
+        scene = _incremental_scene(pm, work, sorted(main_comp), align_cams, skipped, str(exc),
+                                   _guessed_views(views, sorted(main_comp), opts), opts.optimize_focal)
     timings["align_s"] = time.perf_counter() - t0
     for name, reason in scene.skipped.items():
         skipped.setdefault(name, reason)
@@ -367,7 +368,7 @@ def reconstruct(views: list[InputView], opts: ReconOptions, skipped: dict[str, s
     final = dict(aligned)
     # a field-of-view prior is a guess, not a cue: those views' focal length and principal point
     # are refined (the others stay fixed)
-    guessed = [k for k in recon_idx if views[k].source.split("+")[0] == "prior" and not opts.optimize_focal]
+    guessed = _guessed_views(views, recon_idx, opts)
     if guessed:
         logger.info("intrinsics of %s are a prior guess: refined in the bundle adjustment",
                     ", ".join(views[k].name for k in guessed))
@@ -478,18 +479,31 @@ def _align_with_fallbacks(pairs, cams, names, opts: ReconOptions):
     return scene
 
 
-def _incremental_scene(pm, work, views: list[int], align_cams, skipped: dict[str, str], why: str):
+def _guessed_views(views: list[InputView], idx: Sequence[int], opts: ReconOptions) -> list[int]:
+    """Views whose intrinsics are only the field-of-view prior: their focal length and principal
+    point are refined, anchored by the calibrated views - unless nothing anchors them (every view
+    a guess) or --optimize-focal frees all focal lengths anyway."""
+    guess = [k for k in idx if views[k].source.split("+")[0] == "prior"]
+    if opts.optimize_focal or len(guess) == len(idx):
+        return []
+    return guess
+
+
+def _incremental_scene(pm, work, views: list[int], align_cams, skipped: dict[str, str], why: str,
+                       guessed: Sequence[int] = (), refine_focal: bool = False):
     """Scene from incremental registration + pose-known depth fusion (the fallback when the
     global alignment fails); the bundle adjustment then refines it as usual."""
     from recon.refine import depth_from_pairs, incremental_init
     from recon.scene import Scene
 
-    inc = incremental_init([w.intrinsics for w in work], pm.features, pm.geometries, views)
+    inc = incremental_init([w.intrinsics for w in work], pm.features, pm.geometries, views, guessed=guessed,
+                           refine_focal=refine_focal)
     if len(inc.registered) < 2:
         raise UserError(f"no reconstruction possible: global alignment failed ({why}) and incremental "
                         f"registration found no initial pair")
-    for k, reason in inc.reasons.items():
-        skipped.setdefault(work[k].name, f"not registered: {reason}")
+    for k in views:
+        if k not in inc.registered:
+            skipped.setdefault(work[k].name, f"not registered: {inc.reasons.get(k, 'no usable 2D-3D matches')}")
     reg = inc.registered
     c2w = {k: inc.cam_to_world[k] for k in reg}
     pairs = [p for p in pm.pairs if p.i in c2w and p.j in c2w]

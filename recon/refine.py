@@ -454,6 +454,7 @@ class IncrementalInit:
     registered: list[int]
     reasons: dict[int, str] = field(default_factory=dict)
     seed_pair: tuple[int, int] | None = None
+    intrinsics: list[Intrinsics] | None = None  # with guessed views' intrinsics refined
 
     def to_json(self) -> dict[str, Any]:
         return {"registered": self.registered, "seed_pair": self.seed_pair,
@@ -476,12 +477,18 @@ def incremental_init(
     views: Sequence[int] | None = None,
     min_pnp_inliers: int = 15,
     pnp_error_px: float = 4.0,
+    guessed: Sequence[int] = (),
+    local_ba: bool = True,
+    refine_focal: bool = False,
 ) -> IncrementalInit:
     """Classic incremental registration with fixed intrinsics, used as the bundle adjustment's
     initialisation when the global alignment fails: the verified pair with the most inliers
     (weighted by triangulation angle) fixes two cameras (unit baseline), its tracks are
     triangulated, then each further view is registered by PnP RANSAC (OpenCV SQPnP) on the
-    tracks it shares with the model, and new tracks are triangulated."""
+    tracks it shares with the model, and new tracks are triangulated. `guessed` views (intrinsics
+    only a prior) are avoided for the initial pair and get their intrinsics refined by the local
+    bundle adjustment (`local_ba`) that follows each registration; `.intrinsics` returns them.
+    `refine_focal` frees every view's focal length in those adjustments (no intrinsic cue)."""
     import cv2
 
     n = len(intrinsics)
@@ -491,7 +498,15 @@ def incremental_init(
     ok = [(k, g) for k, g in geometries.items() if g.ok and k[0] in allowed and k[1] in allowed]
     if not ok:
         return IncrementalInit(c2w, [], {v: "no verified pair" for v in allowed})
-    (a, b), g = max(ok, key=lambda kg: kg[1].num_inliers * min(1.0, kg[1].median_tri_angle_deg / 5.0))
+    guess = set(int(v) for v in guessed)
+    intrinsics = list(intrinsics)
+
+    def seed_score(kg):
+        (i, j), geo = kg
+        trust = 0.1 ** len({i, j} & guess)
+        return trust * geo.num_inliers * min(1.0, geo.median_tri_angle_deg / 10.0)
+
+    (a, b), g = max(ok, key=seed_score)
     c2w[a] = np.eye(4)
     c2w[b] = g.cam2_to_cam1
     reg = {a, b}
@@ -552,9 +567,20 @@ def incremental_init(
         c2w[v] = T
         reg.add(v)
         reasons.pop(v, None)
+        if local_ba and len(reg) >= 3:
+            res = refine_poses([T if T is not None else np.eye(4) for T in c2w], intrinsics, features, geometries,
+                               views=sorted(reg), rounds=2, init_max_error_px=2 * pnp_error_px,
+                               free_intrinsics_views=sorted(guess & reg), refine_focal=refine_focal)
+            if res.ok:
+                for k in reg:
+                    c2w[k] = res.cam_to_world[k]
+                if res.intrinsics is not None:
+                    intrinsics = list(res.intrinsics)
         if reg == allowed:
             break
-    return IncrementalInit(c2w, sorted(reg), {k: r for k, r in reasons.items() if k not in reg}, (a, b))
+    out = IncrementalInit(c2w, sorted(reg), {k: r for k, r in reasons.items() if k not in reg}, (a, b))
+    out.intrinsics = intrinsics
+    return out
 
 
 def depth_from_pairs(
