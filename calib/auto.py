@@ -4,10 +4,11 @@ The automatic chain, per image, takes the first source that answers:
 given intrinsics (a file or `known`) > EXIF > DM-Calib (only when weights are configured) >
 multi-view self-calibration (when >= 2 images overlap; images already resolved anchor it; taken
 when its confidence >= 0.2) > vanishing points (two or more orthogonal directions, confidence >= 0.3)
-> a field-of-view prior (`calib.prior`, always flagged as a guess). Each result records its source,
+> a multi-view estimate of lower confidence (its focal sigma is still <= 15 %) > a field-of-view prior (`calib.prior`, always flagged as a guess). Each result records its source,
 a confidence in [0, 1] and the values of every other candidate that was computed (in "auto" the
 vanishing-point estimate of every image is computed as a cross-check: a multi-view focal that
-disagrees with a confident one by more than 30 % keeps its value with half the confidence).
+disagrees with a confident one by more than 30 % keeps its value with half the confidence, and a
+low-confidence one that a confident one confirms within 5 % is taken).
 Intrinsics are in each image's own pixel frame (EXIF orientation applied), OpenCV convention.
 """
 
@@ -41,6 +42,10 @@ MIN_VANISHING_CONFIDENCE = 0.3
 #: A multi-view focal that disagrees with a confident vanishing-point focal by more than this
 #: factor keeps its value but has its confidence halved (and a note says so).
 DISAGREEMENT_FACTOR = 1.3
+#: A low-confidence multi-view focal that a confident vanishing-point focal confirms within this
+#: factor is taken (its confidence raised to MIN_MULTIVIEW_CONFIDENCE): two independent estimators
+#: agree, and the multi-view one also carries the jointly estimated principal point.
+AGREEMENT_FACTOR = 1.05
 
 
 @dataclass
@@ -285,6 +290,12 @@ def calibrate(
                                     f"multiview focal {mv.intrinsics[k].fx:.1f} px disagrees with the vanishing-point "
                                     f"focal {vp.intrinsics.fx:.1f} px by {max(ratio, 1 / ratio):.2f}x; confidence halved"
                                 )
+                            elif max(ratio, 1 / ratio) <= AGREEMENT_FACTOR and conf < MIN_MULTIVIEW_CONFIDENCE:
+                                conf = MIN_MULTIVIEW_CONFIDENCE
+                                notes[k].append(
+                                    f"multiview focal confirmed by the vanishing points (within "
+                                    f"{100 * (max(ratio, 1 / ratio) - 1):.1f} %); confidence raised to {conf:.2f}"
+                                )
                     candidates[k]["multiview"] = _candidate(mv.intrinsics[k], conf, note)
                     if conf >= MIN_MULTIVIEW_CONFIDENCE or method == "multiview":
                         take(k, mv.intrinsics[k], "multiview", conf)
@@ -316,6 +327,15 @@ def calibrate(
                 take(k, vp.intrinsics, "vanishing", vp.confidence)
             elif chosen[k] is None:
                 notes[k].append(f"vanishing: {vp.n_orthogonal} orthogonal directions, confidence {vp.confidence:.2f}")
+
+    if method == "auto":
+        # a multi-view estimate below the confidence threshold (focal sigma 4-15 %) is still a
+        # measurement of this image, far closer than a field-of-view guess: it goes before the prior
+        for k in range(n):
+            mv_cand = candidates[k].get("multiview")
+            if chosen[k] is None and mv_cand and mv_cand["intrinsics"] is not None:
+                notes[k].append("multiview taken despite its low confidence (better than the field-of-view prior)")
+                take(k, Intrinsics.from_dict(mv_cand["intrinsics"]), "multiview", float(mv_cand["confidence"]))
 
     results = []
     for k in range(n):

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -70,6 +70,20 @@ def rgb_to_gray(rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) -> (H, W) with weights 0.299, 0.587, 0.114."""
     rgb = np.asarray(rgb, dtype=np.float32)
     return (rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114).astype(np.float32)
+
+
+def working_gray(image: Any, max_side: int) -> tuple[np.ndarray, int, int]:
+    """Grayscale float32 copy of `image` (path, LoadedImage or array) downscaled (INTER_AREA) so
+    that its long side is at most `max_side` -> (gray, full width, full height)."""
+    import cv2
+
+    rgb = as_rgb_float(image)
+    H, W = rgb.shape[:2]
+    gray = rgb_to_gray(rgb)
+    s = min(1.0, max_side / max(W, H))
+    if s < 1.0:
+        gray = cv2.resize(gray, (round(W * s), round(H * s)), interpolation=cv2.INTER_AREA)
+    return gray, W, H
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:

@@ -40,6 +40,7 @@ import numpy as np
 
 from calib.bundle import BundleProblem, solve
 from calib.camera import Intrinsics
+from calib.image_io import working_gray
 from calib.twoview import DescriptorIndex, Features, PairGeometry, bougnoux_focals, essential_cost, extract_features, verify_pair
 
 logger = logging.getLogger(__name__)
@@ -68,6 +69,8 @@ class MultiViewOptions:
     # count for self-calibrating per-image focal lengths and principal points from points alone)
     pp_min_offset: float = 0.02  # ... and only if it lies this far (x long side) from the centre
     pp_test_chi2: float = 13.8  # chi-square(2) at 0.999: the centre is rejected above this
+    pp_points_check: bool = True  # estimated principal points must also explain the tracks better
+    pp_points_chi2_per_image: float = 13.8  # ... by this many sigma^2 per freed image
     min_line_segments: int = 20  # per image, for the Manhattan terms
     loose_assign_deg: float = 40.0  # first Manhattan assignment: candidate-to-axis angle
     vp_sigma_rad: float = 0.001  # precision floor of one image's vanishing direction (correlated errors)
@@ -118,21 +121,6 @@ class MultiViewResult:
 
 
 # --- helpers -------------------------------------------------------------------------------------
-def _load_gray(image: Any, max_side: int) -> tuple[np.ndarray, int, int]:
-    """(working gray image float32, full width, full height)."""
-    import cv2
-
-    from calib.image_io import as_rgb_float, rgb_to_gray
-
-    rgb = as_rgb_float(image)
-    H, W = rgb.shape[:2]
-    gray = rgb_to_gray(rgb)
-    s = min(1.0, max_side / max(W, H))
-    if s < 1.0:
-        gray = cv2.resize(gray, (round(W * s), round(H * s)), interpolation=cv2.INTER_AREA)
-    return gray, W, H
-
-
 def _K(f: float, c: np.ndarray) -> np.ndarray:
     return np.array([[f, 0, c[0]], [0, f, c[1]], [0, 0, 1.0]])
 
@@ -359,6 +347,13 @@ class _Reconstruction:
         self.c[regs] = prob.c
         self.points[tids] = prob.points
 
+    def snapshot(self) -> tuple[np.ndarray, ...]:
+        """Copy of the mutable state (cameras, points, active observations)."""
+        return tuple(a.copy() for a in (self.f, self.c, self.R, self.t, self.points, self.active))
+
+    def restore(self, state: tuple[np.ndarray, ...]) -> None:
+        self.f, self.c, self.R, self.t, self.points, self.active = (a.copy() for a in state)
+
     def retriangulate_all(self) -> None:
         """Triangulate every track again from the refined cameras (drops the worse ones)."""
         self.points[:] = np.nan
@@ -582,7 +577,7 @@ def _prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intr
     n = len(images)
     grays, sizes = [], []
     for img in images:
-        g, W, H = _load_gray(img, opt.max_side)
+        g, W, H = working_gray(img, opt.max_side)
         grays.append(g)
         sizes.append((W, H))
     work = [(g.shape[1], g.shape[0]) for g in grays]
@@ -914,10 +909,12 @@ def _refine(prep: _Prepared, rec: _Reconstruction, reference: int, opt: MultiVie
     return report, regs, refine_c, R_cur
 
 
-def _consistency_score(prep: _Prepared, rec: _Reconstruction, R_M: np.ndarray | None, tau: float = 2.0) -> float:
-    """Truncated squared error (px²) of every track observation and every line segment under a
-    hypothesis' cameras - the same data for every hypothesis, so lower is better. Tracks are
-    re-triangulated (DLT) from the hypothesis' registered cameras; what it cannot explain costs tau²."""
+def _consistency_score(prep: _Prepared, rec: _Reconstruction, R_M: np.ndarray | None, tau: float = 2.0,
+                       lines: bool = True) -> float:
+    """Truncated squared error (px²) of every track observation and (with `lines`) every line
+    segment under a hypothesis' cameras - the same data for every hypothesis, so lower is better.
+    Tracks are re-triangulated (DLT) from the hypothesis' registered cameras; what it cannot
+    explain costs tau²."""
     tr = prep.tracks
     total = 0.0
     sel = rec.registered[tr.obs_img]
@@ -948,7 +945,7 @@ def _consistency_score(prep: _Prepared, rec: _Reconstruction, R_M: np.ndarray | 
         total += float(np.sum(np.minimum(err, tau) ** 2))
         explained = len(idx)
     total += (n_obs_all - explained) * tau**2
-    for i, vr in prep.vanishing.items():
+    for i, vr in (prep.vanishing.items() if lines else ()):
         if vr.segments is None or len(vr.segments) == 0:
             continue
         if R_M is None or not rec.registered[i]:
@@ -999,29 +996,68 @@ def calibrate_multiview(
     results: list[_Hypothesis] = []
     last_reasons = dict(prep.unconstrained)
     for name, f, c, has_f in hyps:
-        rng = np.random.default_rng(opt.seed)
-        try:
-            rec, reference, reasons = _reconstruct(prep, f, c, has_f, opt, rng)
-            last_reasons = reasons
-            if rec is None:
-                logger.debug("hypothesis %s: reconstruction failed", name)
-                continue
-            report, regs, pp_free, R_M = _refine(prep, rec, reference, opt, rng)
-        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
-            logger.warning("multi-view: the %s start failed numerically (%s)", name, exc)
-            continue
-        if report is None:
-            continue
-        hyp = _Hypothesis(name, rec, reference, pp_free, R_M, report, regs, reasons)
-        hyp.score = _consistency_score(prep, rec, R_M)
-        logger.debug("hypothesis %s: score %.1f, %d registered", name, hyp.score, len(regs))
-        results.append(hyp)
+        hyp, last_reasons = _run_hypothesis(prep, name, f, c, has_f, opt, last_reasons)
+        if hyp is not None:
+            results.append(hyp)
     if not results:
         return _empty_result(n, last_reasons)
     best = min(results, key=lambda h: h.score)
+    if opt.estimate_principal_point is None and opt.pp_points_check and best.pp_free.any():
+        best = _check_principal_points_by_points(prep, best, hyps, opt)
     t_end = time.perf_counter()
     timings = dict(prep.timings, init=t_init - t_start - sum(prep.timings.values()), reconstruct_refine=t_end - t_init)
     return _result(prep, best, known, results, timings, t_end - t_start, opt)
+
+
+def _run_hypothesis(prep: _Prepared, name: str, f: np.ndarray, c: np.ndarray, has_f: np.ndarray,
+                    opt: MultiViewOptions, reasons: dict[int, str]) -> tuple["_Hypothesis | None", dict[int, str]]:
+    """Reconstruct and refine one start -> (hypothesis or None, the reasons of unconstrained images)."""
+    rng = np.random.default_rng(opt.seed)
+    try:
+        rec, reference, reasons = _reconstruct(prep, f, c, has_f, opt, rng)
+        if rec is None:
+            logger.debug("hypothesis %s: reconstruction failed", name)
+            return None, reasons
+        report, regs, pp_free, R_M = _refine(prep, rec, reference, opt, rng)
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+        logger.warning("multi-view: the %s start failed numerically (%s)", name, exc)
+        return None, reasons
+    if report is None:
+        return None, reasons
+    hyp = _Hypothesis(name, rec, reference, pp_free, R_M, report, regs, reasons)
+    hyp.score = _consistency_score(prep, rec, R_M)
+    logger.debug("hypothesis %s: score %.1f, %d registered", name, hyp.score, len(regs))
+    return hyp, reasons
+
+
+def _check_principal_points_by_points(prep: _Prepared, best: "_Hypothesis", hyps: list, opt: MultiViewOptions
+                                      ) -> "_Hypothesis":
+    """Model selection by the point reprojections alone. The line terms that move principal points
+    off the centre carry correlated model errors (a misassigned or not quite orthogonal direction
+    on a facade slides every principal point and focal length together), so the estimated
+    principal points stay only if the tracks are explained clearly better with them than by the
+    same start reconstructed with every principal point at the centre: by more than
+    `pp_points_chi2_per_image` x sigma^2 per freed image (sigma^2: the mean truncated squared
+    reprojection error of the estimated model)."""
+    from dataclasses import replace
+
+    start = next(h for h in hyps if h[0] == best.name)
+    alt, _ = _run_hypothesis(prep, best.name + "+centre", start[1], start[2], start[3],
+                             replace(opt, estimate_principal_point=False), {})
+    if alt is None:
+        return best
+    score_est = _consistency_score(prep, best.rec, None, lines=False)
+    score_centre = _consistency_score(prep, alt.rec, None, lines=False)
+    n_free = int(np.count_nonzero(best.pp_free))
+    sigma2 = max(score_est / max(1, len(prep.tracks.obs_track)), 1e-4)
+    margin = opt.pp_points_chi2_per_image * n_free * sigma2
+    logger.debug("principal points by the tracks: estimated %.1f px^2, centre %.1f px^2 (margin %.1f)",
+                 score_est, score_centre, margin)
+    if score_centre <= score_est + margin:
+        logger.info("multi-view: the estimated principal points do not explain the tracks better than the "
+                    "centre (%.1f vs %.1f px^2); they stay at the centre", score_est, score_centre)
+        return alt
+    return best
 
 
 def _empty_result(n: int, reasons: dict[int, str]) -> MultiViewResult:

@@ -372,17 +372,10 @@ def calibrate_vanishing(
     the result is scaled back to the input size exactly. `estimate_principal_point`: None decides
     from the fit (three directions with a well-conditioned principal point), False keeps the centre.
     """
-    from calib.image_io import as_rgb_float, rgb_to_gray
+    from calib.image_io import working_gray
 
     opt = options or VanishingOptions()
-    rgb = as_rgb_float(image)
-    H, W = rgb.shape[:2]
-    gray = rgb_to_gray(rgb)
-    s = min(1.0, max_side / max(W, H))
-    if s < 1.0:
-        import cv2
-
-        gray = cv2.resize(gray, (round(W * s), round(H * s)), interpolation=cv2.INTER_AREA)
+    gray, W, H = working_gray(image, max_side)
     h, w = gray.shape
     result = _calibrate_gray(gray, opt, estimate_principal_point)
     if result.intrinsics is not None and (w, h) != (W, H):

@@ -25,60 +25,24 @@ from __future__ import annotations
 
 import argparse
 import logging
-import shutil
-import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pipelines._common import UserError, cli_entry, setup_logging, write_json
+from pipelines._common import cli_entry, setup_logging
+from pipelines.bench_common import (ROWS, BenchContext, add_protocol_arguments, make_bench_scene, ours_options,
+                                    parse_rows, run_all, select_views, write_results)
+
+__all__ = ["ROWS", "make_bench_scene", "ours_options", "select_views", "summarise", "markdown_table", "main"]
 
 logger = logging.getLogger("pipelines.bench_pose_error")
 
-ROWS = {
-    "ours-calib": "ours (fixed K from calib)",
-    "ours-gt": "ours (GT K)",
-    "ours-nocue": "ours (optimize focal = no cue)",
-    "pycolmap": "pycolmap incremental SfM",
-    "pycolmap-gt": "pycolmap (GT K fixed)",
-}
 INTRINSICS_ROWS = {
     "gt": ["ours-gt", "pycolmap-gt", "pycolmap"],
     "calib": ["ours-calib", "ours-nocue", "pycolmap"],
     "all": ["ours-calib", "ours-gt", "ours-nocue", "pycolmap", "pycolmap-gt"],
 }
-
-
-def select_views(n: int, count: int | None, first: int | None, seed: int) -> list[int]:
-    """`count` consecutive view indices (all when None)."""
-    if count is None or count >= n:
-        return list(range(n))
-    if count < 1:
-        raise UserError("--views must be >= 1")
-    start = first if first is not None else seed % (n - count + 1)
-    if start + count > n:
-        raise UserError(f"--first {start} with --views {count} runs past the {n} views")
-    return list(range(start, start + count))
-
-
-def make_bench_scene(ds, indices: list[int], work: Path, zoom: str, zmin: float, zmax: float, seed: int,
-                     max_side: int | None):
-    """Zoomed (or plain, downscaled) copy of the chosen views laid out as a SCENE_DIR, plus a
-    separate gt_intrinsics.json. Returns (scene_dir, zoomed Dataset)."""
-    from pipelines.datasets import write_scene_dir, zoom_dataset
-
-    sub = ds.subset(indices)
-    if zoom == "none":
-        zds = zoom_dataset(sub, work / "src", mode="centre", zmin=1.0, zmax=1.0, seed=seed, max_side=max_side)
-    else:
-        zds = zoom_dataset(sub, work / "src", mode=zoom, zmin=zmin, zmax=zmax, seed=seed, max_side=max_side)
-    scene_dir = write_scene_dir(zds, work / "scene", with_gt=True, with_intrinsics=False)
-    write_json(work / "gt_intrinsics.json",
-               {v.name: dict(v.intrinsics.to_dict(), source="given (ground truth)", confidence=1.0)
-                for v in zds.views})
-    return scene_dir, zds
 
 
 def _errors(est: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -89,19 +53,6 @@ def _errors(est: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict[str, 
     pe = pose_error_report(est, {n: gt[n] for n in est})
     return {k: pe.to_json()[k] for k in ("max_rel_rot_deg", "mean_rel_rot_deg", "max_centre_err_pct",
                                          "mean_centre_err_pct")}
-
-
-def ours_options(row: str, work: Path, max_side: int, quiet: bool, graph: str = "auto"):
-    """ReconOptions of a benchmark row."""
-    from pipelines.run_sparse_recon import ReconOptions
-
-    opts = ReconOptions(mesh="none", max_side=max_side, progress=not quiet, graph=graph)
-    if row == "ours-gt":
-        opts.intrinsics_file = work / "gt_intrinsics.json"
-    elif row == "ours-nocue":
-        opts.calib_method = "prior"
-        opts.optimize_focal = True
-    return opts
 
 
 def run_ours(scene_dir: Path, work: Path, row: str, max_side: int, quiet: bool, graph: str = "auto"):
@@ -126,50 +77,24 @@ def run_peer(zds, row: str, max_side: int, seed: int):
                                     "intrinsics": {k: v.to_dict() for k, v in res.intrinsics.items()}}
 
 
-def bench_one(name: str, seed: int, args, rows: list[str]) -> list[dict[str, Any]]:
-    from pipelines.datasets import load_dataset
-
-    ds = load_dataset(name)
-    if not ds.has_poses:
-        raise UserError(f"dataset {name} has no ground-truth poses")
-    idx = select_views(len(ds.views), args.views, args.first, seed)
-    keep_work = args.work is not None
-    work = Path(args.work) / f"{name}_{args.zoom}_s{seed}" if keep_work else Path(tempfile.mkdtemp(prefix="bench_pose_"))
-    if work.exists() and keep_work:
-        shutil.rmtree(work)
-    work.mkdir(parents=True, exist_ok=True)
-    out = []
-    try:
-        scene_dir, zds = make_bench_scene(ds, idx, work, args.zoom, args.zmin, args.zmax, seed, args.max_side)
-        gt = {v.name: v.cam_to_world for v in zds.views}
-        for row in rows:
-            t0 = time.perf_counter()
-            rec: dict[str, Any] = {"dataset": name, "seed": seed, "views": [ds.views[k].name for k in idx],
-                                   "zoom": args.zoom, "row": row, "method": ROWS[row]}
-            try:
-                if row.startswith("pycolmap"):
-                    est, info = run_peer(zds, row, args.max_side, seed)
-                else:
-                    est, info = run_ours(scene_dir, work, row, args.max_side, args.quiet, args.graph)
-                before = info.pop("before_refinement", None)
-                rec.update(info)
-                rec["registered"] = len(est)
-                rec["ok"] = len(est) >= 2
-                rec.update(_errors(est, gt))
-                if before:
-                    rec["before_refinement"] = _errors(before, gt)
-            except Exception as exc:  # noqa: BLE001 - one failing run must not end the benchmark
-                rec.update({"registered": 0, "ok": False, "message": f"{type(exc).__name__}: {exc}"})
-            rec["n_views"] = len(idx)
-            rec["seconds"] = time.perf_counter() - t0
-            logger.info("%s seed %d %s: %s", name, seed, ROWS[row],
-                        f"max rel-rot {rec['max_rel_rot_deg']:.3f} deg, centre {rec['max_centre_err_pct']:.3f} %"
-                        if "max_rel_rot_deg" in rec else f"no model ({rec.get('message', '')})")
-            out.append(rec)
-    finally:
-        if not keep_work:
-            shutil.rmtree(work, ignore_errors=True)
-    return out
+def measure_pose(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
+    """Fill one run's record with its pose errors against the zoomed dataset's gt cameras."""
+    a = ctx.args
+    if row.startswith("pycolmap"):
+        est, info = run_peer(ctx.zds, row, a.max_side, ctx.seed)
+    else:
+        est, info = run_ours(ctx.scene_dir, ctx.work, row, a.max_side, a.quiet, a.graph)
+    gt = {v.name: v.cam_to_world for v in ctx.zds.views}
+    before = info.pop("before_refinement", None)
+    rec.update(info)
+    rec["registered"] = len(est)
+    rec["ok"] = len(est) >= 2
+    rec.update(_errors(est, gt))
+    if before:
+        rec["before_refinement"] = _errors(before, gt)
+    if "max_rel_rot_deg" not in rec:
+        return f"no model ({rec.get('message', '')})"
+    return f"max rel-rot {rec['max_rel_rot_deg']:.3f} deg, centre {rec['max_centre_err_pct']:.3f} %"
 
 
 def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -215,21 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bench_pose_error", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("datasets", nargs="+", help="dataset names (pipelines.datasets: herzjesu, temple, toy_room, ...)")
-    p.add_argument("--views", type=int, default=None, help="number of consecutive views (default all)")
-    p.add_argument("--first", type=int, default=None, help="first view (default: seed mod (n - N + 1))")
-    p.add_argument("--zoom", choices=("none", "centre", "random"), default="none")
-    p.add_argument("--zmin", type=float, default=1.0)
-    p.add_argument("--zmax", type=float, default=2.5)
     p.add_argument("--intrinsics", choices=("gt", "calib", "all"), default="all",
                    help="which rows: gt (ours with GT K + pycolmap), calib (ours from calibrate, no cue, pycolmap), all")
     p.add_argument("--methods", default=None, help=f"explicit comma list of rows: {', '.join(ROWS)}")
-    p.add_argument("--no-peer", action="store_true", help="skip the pycolmap rows")
-    p.add_argument("--seeds", default="0", help="comma list of seeds (default 0)")
-    p.add_argument("--max-side", type=int, default=1024, help="downscale images to this long side first (default 1024)")
-    p.add_argument("--graph", default="auto")
-    p.add_argument("--json", type=Path, default=None, help="write all per-run results and the summary here")
-    p.add_argument("--work", type=Path, default=None, help="keep the generated scenes in this folder")
-    p.add_argument("-q", "--quiet", action="store_true")
+    add_protocol_arguments(p)
     return p
 
 
@@ -237,26 +151,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(quiet=args.quiet)
-    try:
-        seeds = [int(s) for s in str(args.seeds).split(",") if s.strip()]
-    except ValueError:
-        raise UserError(f"--seeds must be a comma list of integers, got {args.seeds!r}") from None
-    rows = args.methods.split(",") if args.methods else list(INTRINSICS_ROWS[args.intrinsics])
-    unknown = [r for r in rows if r not in ROWS]
-    if unknown:
-        raise UserError(f"unknown --methods {unknown}; choose from {', '.join(ROWS)}")
-    if args.no_peer:
-        rows = [r for r in rows if not r.startswith("pycolmap")]
-    records = []
-    for name in args.datasets:
-        for seed in seeds:
-            records += bench_one(name, seed, args, rows)
+    rows = parse_rows(args.methods.split(",") if args.methods else list(INTRINSICS_ROWS[args.intrinsics]),
+                      args.no_peer)
+    seeds, records = run_all(args, rows, measure_pose, logger, prefix="bench_pose_")
     summary = summarise(records)
     title = (f"Pose error, zoom {args.zoom}" + (f" [{args.zmin}, {args.zmax}]" if args.zoom != "none" else "")
              + f", views {args.views or 'all'}, seeds {','.join(map(str, seeds))}, images <= {args.max_side} px")
     print(markdown_table(summary, f"### {title}"))
-    if args.json:
-        write_json(args.json, {"protocol": vars(args), "summary": summary, "runs": records})
+    write_results(args, summary, records)
     return 0
 
 

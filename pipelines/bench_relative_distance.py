@@ -18,17 +18,15 @@ from __future__ import annotations
 
 import argparse
 import logging
-import shutil
-import tempfile
-import time
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
 from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
-from pipelines._common import UserError, cli_entry, setup_logging, write_json
-from pipelines.bench_pose_error import ROWS, make_bench_scene, ours_options, select_views
+from pipelines._common import UserError, cli_entry, setup_logging
+from pipelines.bench_common import ROWS, BenchContext, add_protocol_arguments, ours_options, parse_rows, run_all, \
+    write_results
 
 logger = logging.getLogger("pipelines.bench_relative_distance")
 
@@ -133,54 +131,36 @@ def _measure(est: np.ndarray, gt: np.ndarray, seed: int) -> dict[str, Any] | Non
     return relative_distance_report(est, gt, n_pairs=20000, seed=seed).to_json()
 
 
-def bench_one(name: str, seed: int, args, rows: list[str]) -> list[dict[str, Any]]:
-    from pipelines.datasets import load_dataset
+def measure_distances(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
+    """Fill one run's record with its sparse (and, where gt depth applies, dense) distance errors."""
     from pipelines.run_sparse_recon import reconstruct_dir
     from recon.colmap import run_pycolmap_sfm
 
-    ds = load_dataset(name)
-    idx = select_views(len(ds.views), args.views, args.first, seed)
-    work = Path(tempfile.mkdtemp(prefix="bench_dist_"))
-    out = []
-    try:
-        scene_dir, zds = make_bench_scene(ds, idx, work, args.zoom, args.zmin, args.zmax, seed, args.max_side)
-        gt_views = {v.name: v for v in zds.views}
-        if args.zoom == "none":  # unzoomed copies (maybe downscaled): the gt depth maps still apply
-            for v, orig in zip(zds.views, [ds.views[k] for k in idx]):
-                v.depth_path = orig.depth_path
-        for row in rows:
-            t0 = time.perf_counter()
-            rec: dict[str, Any] = {"dataset": name, "seed": seed, "row": row, "method": ROWS[row],
-                                   "views": [ds.views[k].name for k in idx], "zoom": args.zoom}
-            try:
-                if row.startswith("pycolmap"):
-                    known = [v.intrinsics for v in zds.views] if row == "pycolmap-gt" else None
-                    res = run_pycolmap_sfm([v.path for v in zds.views], known_intrinsics=known,
-                                           max_image_size=args.max_side, seed=seed)
-                    if not res.ok:
-                        raise UserError(res.message or "pycolmap found no model")
-                    e, g = sparse_pairs_pycolmap(res.reconstruction, gt_views)
-                    rec["registered"] = len(res.registered)
-                else:
-                    opts = ours_options(row, work, args.max_side, args.quiet, args.graph)
-                    result, _ = reconstruct_dir(scene_dir, opts)
-                    e, g = sparse_pairs_ours(result, gt_views)
-                    rec["registered"] = len(result.recon_idx)
-                    dense = dense_pairs_ours(result, gt_views)
-                    if dense is not None:
-                        rec["dense"] = _measure(*dense, seed)
-                rec["sparse"] = _measure(e, g, seed)
-                rec["ok"] = rec["sparse"] is not None
-            except Exception as exc:  # noqa: BLE001 - one failing run must not end the benchmark
-                rec.update({"ok": False, "registered": 0, "message": f"{type(exc).__name__}: {exc}"})
-            rec["seconds"] = time.perf_counter() - t0
-            logger.info("%s seed %d %s: %s", name, seed, ROWS[row],
-                        f"sparse median rel. distance error {rec['sparse']['median_rel_dist_err']:.4f}"
-                        if rec.get("sparse") else f"no result ({rec.get('message', '')})")
-            out.append(rec)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-    return out
+    a = ctx.args
+    gt_views = {v.name: v for v in ctx.zds.views}
+    if a.zoom == "none":  # unzoomed copies (maybe downscaled): the gt depth maps still apply
+        for v, k in zip(ctx.zds.views, ctx.indices):
+            v.depth_path = ctx.source.views[k].depth_path
+    if row.startswith("pycolmap"):
+        known = [v.intrinsics for v in ctx.zds.views] if row == "pycolmap-gt" else None
+        res = run_pycolmap_sfm([v.path for v in ctx.zds.views], known_intrinsics=known,
+                               max_image_size=a.max_side, seed=ctx.seed)
+        if not res.ok:
+            raise UserError(res.message or "pycolmap found no model")
+        e, g = sparse_pairs_pycolmap(res.reconstruction, gt_views)
+        rec["registered"] = len(res.registered)
+    else:
+        result, _ = reconstruct_dir(ctx.scene_dir, ours_options(row, ctx.work, a.max_side, a.quiet, a.graph))
+        e, g = sparse_pairs_ours(result, gt_views)
+        rec["registered"] = len(result.recon_idx)
+        dense = dense_pairs_ours(result, gt_views)
+        if dense is not None:
+            rec["dense"] = _measure(*dense, ctx.seed)
+    rec["sparse"] = _measure(e, g, ctx.seed)
+    rec["ok"] = rec["sparse"] is not None
+    if not rec["ok"]:
+        return "no result (too few points)"
+    return f"sparse median rel. distance error {rec['sparse']['median_rel_dist_err']:.4f}"
 
 
 def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -216,18 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bench_relative_distance", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("datasets", nargs="+")
-    p.add_argument("--views", type=int, default=None)
-    p.add_argument("--first", type=int, default=None)
-    p.add_argument("--zoom", choices=("none", "centre", "random"), default="none")
-    p.add_argument("--zmin", type=float, default=1.0)
-    p.add_argument("--zmax", type=float, default=2.5)
     p.add_argument("--methods", default=",".join(DEFAULT_ROWS), help=f"comma list of rows: {', '.join(ROWS)}")
-    p.add_argument("--no-peer", action="store_true")
-    p.add_argument("--seeds", default="0")
-    p.add_argument("--max-side", type=int, default=1024)
-    p.add_argument("--graph", default="auto")
-    p.add_argument("--json", type=Path, default=None)
-    p.add_argument("-q", "--quiet", action="store_true")
+    add_protocol_arguments(p)
     return p
 
 
@@ -235,26 +205,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(quiet=args.quiet)
-    try:
-        seeds = [int(s) for s in str(args.seeds).split(",") if s.strip()]
-    except ValueError:
-        raise UserError(f"--seeds must be a comma list of integers, got {args.seeds!r}") from None
-    rows = [r for r in args.methods.split(",") if r]
-    unknown = [r for r in rows if r not in ROWS]
-    if unknown:
-        raise UserError(f"unknown --methods {unknown}; choose from {', '.join(ROWS)}")
-    if args.no_peer:
-        rows = [r for r in rows if not r.startswith("pycolmap")]
-    records = []
-    for name in args.datasets:
-        for seed in seeds:
-            records += bench_one(name, seed, args, rows)
+    rows = parse_rows([r for r in args.methods.split(",") if r], args.no_peer)
+    seeds, records = run_all(args, rows, measure_distances, logger, prefix="bench_dist_")
     summary = summarise(records)
     title = (f"Relative distance error, zoom {args.zoom}, views {args.views or 'all'}, "
              f"seeds {','.join(map(str, seeds))}, images <= {args.max_side} px")
     print(markdown_table(summary, f"### {title}"))
-    if args.json:
-        write_json(args.json, {"protocol": vars(args), "summary": summary, "runs": records})
+    write_results(args, summary, records)
     return 0
 
 

@@ -366,8 +366,8 @@ def reconstruct(views: list[InputView], opts: ReconOptions, skipped: dict[str, s
             feat_cams[k] = scene_intr[k].resized_to(work[k].intrinsics.width, work[k].intrinsics.height)
     refine_res = None
     final = dict(aligned)
-    # a field-of-view prior is a guess, not a cue: those views' focal length and principal point
-    # are refined (the others stay fixed)
+    # a field-of-view prior is a guess, not a cue: those views' focal length (one, square pixels)
+    # and principal point are refined; the others stay fixed
     guessed = _guessed_views(views, recon_idx, opts)
     if guessed:
         logger.info("intrinsics of %s are a prior guess: refined in the bundle adjustment",

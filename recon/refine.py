@@ -173,7 +173,7 @@ class RefineResult:
             "intrinsics": ("fixed (focal lengths and principal points not refined)" if self.intrinsics is None
                            else "focal lengths refined, principal points fixed" if not self.free_views
                            else f"fixed, except views {sorted(self.free_views)} (guessed intrinsics: focal "
-                                "and principal point refined)"),
+                                "length and principal point refined)"),
         }
 
 
@@ -205,6 +205,19 @@ def quiet_pycolmap(level: int = 2) -> None:
         pass
 
 
+def _ba_camera(cam: Intrinsics, camera_id: int, free: bool):
+    """The pycolmap camera of one view in the bundle adjustment: PINHOLE when its intrinsics are
+    held; a freed camera with square pixels (fx = fy, as every estimator here returns) becomes
+    SIMPLE_PINHOLE, so one focal length is refined rather than two independent ones that a few
+    views cannot tell apart."""
+    import pycolmap
+
+    if free and abs(cam.fx / cam.fy - 1.0) < 1e-9:
+        return pycolmap.Camera(model="SIMPLE_PINHOLE", width=cam.width, height=cam.height, camera_id=camera_id,
+                               params=[cam.fx, cam.cx + COLMAP_PIXEL_OFFSET, cam.cy + COLMAP_PIXEL_OFFSET])
+    return cam.to_pycolmap(camera_id=camera_id)
+
+
 def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scale_px, max_iterations,
                    refine_focal=False, num_threads=1, refine_pp=False, free_views=frozenset()):
     import pycolmap
@@ -213,8 +226,9 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
 
     rec = pycolmap.Reconstruction()
     used_views = sorted({int(v) for tr in tracks for v in tr[:, 0]})
+    freed = set(used_views) if (refine_focal or refine_pp) else set(int(v) for v in free_views)
     for v in used_views:
-        rec.add_camera_with_trivial_rig(intrinsics[v].to_pycolmap(camera_id=v + 1))
+        rec.add_camera_with_trivial_rig(_ba_camera(intrinsics[v], v + 1, v in freed))
         kp = features[v].keypoints + COLMAP_PIXEL_OFFSET
         image = pycolmap.Image(name=f"view{v}", keypoints=kp.astype(np.float64), camera_id=v + 1, image_id=v + 1)
         rec.add_image_with_trivial_frame(image, rigid_from_c2w(cam_to_world[v]))
@@ -277,8 +291,9 @@ def refine_poses(
     they are and get no observations). Observation thresholds shrink from `init_max_error_px`
     to `final_max_error_px` over the rounds. `refine_focal` frees the focal lengths (the "no
     intrinsic cue" setting); principal points stay fixed unless `refine_principal_point`.
-    `free_intrinsics_views`: views whose focal lengths AND principal point are refined while the
-    others stay fixed (for intrinsics that are only a guess, e.g. the field-of-view prior).
+    `free_intrinsics_views`: views whose focal length (one, square pixels) and principal point are
+    refined while the others stay fixed (for intrinsics that are only a guess, e.g. the
+    field-of-view prior; the fixed views anchor them).
     """
     quiet_pycolmap()
     intrinsics = list(intrinsics)

@@ -108,3 +108,58 @@ def test_multiview_on_sample_scene():
     for r, v in zip(results, ds.views):
         assert r.source == "multiview"
         assert abs(r.intrinsics.fx - v.intrinsics.fx) / v.intrinsics.fx < 0.03
+
+
+def test_low_confidence_multiview_goes_before_the_prior(monkeypatch):
+    """A multi-view focal whose sigma is 4-15 % (confidence < 0.2) is still taken before the
+    field-of-view prior when no vanishing-point estimate is confident, with a note saying so."""
+    import calib.multiview as mv_mod
+    import calib.vanishing as vp_mod
+    from calib.multiview import MultiViewResult
+
+    cams = [Intrinsics.centred(900.0, 640, 480), Intrinsics.centred(1500.0, 640, 480)]
+
+    def fake_multiview(inputs, options=None, known=None):
+        return MultiViewResult(intrinsics=list(cams), confidence=[0.15, 0.5], principal_point_estimated=[False, False],
+                               focal_sigma_rel=[0.1, 0.02], pp_sigma_px=[math.inf] * 2, pair_focals=[[], []],
+                               unconstrained={}, cam_from_world=[np.eye(4)] * 2)
+
+    class NoVP:
+        intrinsics, confidence, n_orthogonal, principal_point_estimated = None, 0.0, 0, False
+
+    monkeypatch.setattr(mv_mod, "calibrate_multiview", fake_multiview)
+    monkeypatch.setattr(vp_mod, "calibrate_vanishing", lambda *a, **k: NoVP())
+    results = calibrate([np.zeros((480, 640, 3)), np.zeros((480, 640, 3))])
+    assert [r.source for r in results] == ["multiview", "multiview"]
+    assert results[0].intrinsics == cams[0] and results[0].confidence == pytest.approx(0.15)
+    assert results[1].intrinsics == cams[1] and results[1].confidence == pytest.approx(0.5)
+
+
+def test_vanishing_points_confirm_a_low_confidence_multiview_focal(monkeypatch):
+    """A confident vanishing-point focal within 5 % of a low-confidence multi-view focal: the
+    multi-view result (with its jointly estimated principal point) is taken, not the vanishing one."""
+    import calib.multiview as mv_mod
+    import calib.vanishing as vp_mod
+    from calib.auto import MIN_MULTIVIEW_CONFIDENCE
+    from calib.multiview import MultiViewResult
+
+    cams = [Intrinsics(1000.0, 1000.0, 250.0, 300.0, 640, 480), Intrinsics(1000.0, 1000.0, 400.0, 200.0, 640, 480)]
+
+    def fake_multiview(inputs, options=None, known=None):
+        return MultiViewResult(intrinsics=list(cams), confidence=[0.15, 0.15], principal_point_estimated=[True, True],
+                               focal_sigma_rel=[0.1, 0.1], pp_sigma_px=[20.0] * 2, pair_focals=[[], []],
+                               unconstrained={}, cam_from_world=[np.eye(4)] * 2)
+
+    class VP:
+        n_orthogonal, principal_point_estimated, confidence = 3, False, 0.5
+
+        def __init__(self, f):
+            self.intrinsics = Intrinsics.centred(f, 640, 480)
+
+    focals = iter([1030.0, 1500.0])  # image 0 agrees (3 %), image 1 does not (50 %)
+    monkeypatch.setattr(mv_mod, "calibrate_multiview", fake_multiview)
+    monkeypatch.setattr(vp_mod, "calibrate_vanishing", lambda *a, **k: VP(next(focals)))
+    r0, r1 = calibrate([np.zeros((480, 640, 3)), np.zeros((480, 640, 3))])
+    assert r0.source == "multiview" and r0.intrinsics == cams[0]
+    assert r0.confidence == pytest.approx(MIN_MULTIVIEW_CONFIDENCE)
+    assert r1.source == "vanishing" and r1.intrinsics.fx == 1500.0

@@ -75,6 +75,19 @@ def test_to_json(herzjesu):
     assert data["intrinsics"] == [None, None] and set(data["unconstrained"]) == {"0", "1"}
 
 
+def test_biased_line_terms_do_not_move_centred_principal_points(herzjesu, tmp_path):
+    """Views 3-6, centred zoom (seed 3): the facade's line segments alone pull every principal point
+    50-90 px down and every focal length 10-11 % short (a common mode the Wald test accepts); the
+    tracks explain the images as well with the centre, so the centre is kept and e_f stays small."""
+    from pipelines.datasets import zoom_dataset
+
+    ds = zoom_dataset(herzjesu, tmp_path, mode="centre", seed=3, views=[3, 4, 5, 6], max_side=1024)
+    res = calibrate_multiview([v.path for v in ds.views])
+    errs = _errors(ds, res)
+    assert max(e.e_f for e in errs) <= 0.02
+    assert not any(res.principal_point_estimated)
+
+
 # --- the issue's targets (slow) ------------------------------------------------------------------
 def _errors(ds, res):
     out = []

@@ -275,8 +275,8 @@ def test_free_focal_alignment_failure_falls_back(tmp_path, monkeypatch):
 
 
 def test_prior_guess_intrinsics_are_refined(tmp_path, monkeypatch):
-    """A view whose intrinsics are only the field-of-view prior (a guess) has its focal length and
-    principal point refined while the calibrated views stay fixed."""
+    """A view whose intrinsics are only the field-of-view prior (a guess) has its focal length
+    (one, square pixels) and principal point refined while the calibrated views stay fixed."""
     import calib
     from calib.camera import Intrinsics
 
@@ -305,6 +305,7 @@ def test_prior_guess_intrinsics_are_refined(tmp_path, monkeypatch):
     true2 = Intrinsics.from_dict(gt["view_2.png"]["intrinsics"])
     got2 = Intrinsics.from_dict(cams["view_2.png"]["intrinsics"])
     assert abs(got2.fx / true2.fx - 1) < 0.03  # from +20 % back to the truth
+    assert got2.fx == got2.fy  # one focal length refined, not two
     assert Intrinsics.from_dict(cams["view_0.png"]["intrinsics"]) == Intrinsics.from_dict(gt["view_0.png"]["intrinsics"])
     rep = json.loads((out / "report.json").read_text())
     assert rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.5

@@ -50,12 +50,12 @@ def test_essential_cost_vanishes_only_for_the_true_intrinsics():
 
 
 def test_real_pair_matches_ground_truth_geometry(shared_datasets):
-    from calib.multiview import _load_gray
+    from calib.image_io import working_gray
     from calib.twoview import extract_features, verify_pair
     from pipelines.datasets import load_herzjesu
 
     ds = load_herzjesu()
-    grays = [_load_gray(v.path, 800)[0] for v in ds.views[:2]]
+    grays = [working_gray(v.path, 800)[0] for v in ds.views[:2]]
     feats = [extract_features(g, 2000) for g in grays]
     pair = verify_pair(0, 1, feats[0], feats[1])
     assert pair is not None and pair.n_inliers > 200 and pair.h_ratio < 0.95

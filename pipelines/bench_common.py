@@ -1,0 +1,184 @@
+"""Shared protocol of the reconstruction benchmarks (bench_pose_error, bench_relative_distance).
+
+Both benchmarks choose views the same way, build the same zoomed SCENE_DIR, run the same rows
+(methods) and loop over datasets and seeds the same way; only what they measure differs. Each
+benchmark supplies `measure(ctx, row, rec)`, which fills one run's record.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from pipelines._common import UserError, write_json
+
+ROWS = {
+    "ours-calib": "ours (fixed K from calib)",
+    "ours-gt": "ours (GT K)",
+    "ours-nocue": "ours (optimize focal = no cue)",
+    "pycolmap": "pycolmap incremental SfM",
+    "pycolmap-gt": "pycolmap (GT K fixed)",
+}
+
+
+@dataclass
+class BenchContext:
+    """One (dataset, seed) setting: the chosen views, the generated scene and its zoomed dataset."""
+
+    name: str
+    seed: int
+    indices: list[int]
+    view_names: list[str]
+    work: Path
+    scene_dir: Path
+    zds: Any  # pipelines.datasets.Dataset of the zoomed copies (exact K and poses)
+    source: Any  # the original pipelines.datasets.Dataset
+    args: argparse.Namespace
+
+
+def select_views(n: int, count: int | None, first: int | None, seed: int) -> list[int]:
+    """`count` consecutive view indices (all when None), starting at `first` or seed mod (n - count + 1)."""
+    if count is None or count >= n:
+        return list(range(n))
+    if count < 1:
+        raise UserError("--views must be >= 1")
+    start = first if first is not None else seed % (n - count + 1)
+    if start + count > n:
+        raise UserError(f"--first {start} with --views {count} runs past the {n} views")
+    return list(range(start, start + count))
+
+
+def make_bench_scene(ds, indices: list[int], work: Path, zoom: str, zmin: float, zmax: float, seed: int,
+                     max_side: int | None):
+    """Zoomed (or plain, downscaled) copy of the chosen views laid out as a SCENE_DIR, plus a
+    separate gt_intrinsics.json. Returns (scene_dir, zoomed Dataset)."""
+    from pipelines.datasets import write_scene_dir, zoom_dataset
+
+    sub = ds.subset(indices)
+    if zoom == "none":
+        zmin = zmax = 1.0
+        zoom = "centre"
+    zds = zoom_dataset(sub, work / "src", mode=zoom, zmin=zmin, zmax=zmax, seed=seed, max_side=max_side)
+    scene_dir = write_scene_dir(zds, work / "scene", with_gt=True, with_intrinsics=False)
+    write_json(work / "gt_intrinsics.json",
+               {v.name: dict(v.intrinsics.to_dict(), source="given (ground truth)", confidence=1.0)
+                for v in zds.views})
+    return scene_dir, zds
+
+
+def ours_options(row: str, work: Path, max_side: int, quiet: bool, graph: str = "auto"):
+    """ReconOptions of one of our rows: GT K given, the calibrate chain, or the prior with free focals."""
+    from pipelines.run_sparse_recon import ReconOptions
+
+    opts = ReconOptions(mesh="none", max_side=max_side, progress=not quiet, graph=graph)
+    if row == "ours-gt":
+        opts.intrinsics_file = work / "gt_intrinsics.json"
+    elif row == "ours-nocue":
+        opts.calib_method = "prior"
+        opts.optimize_focal = True
+    return opts
+
+
+def add_protocol_arguments(p: argparse.ArgumentParser) -> None:
+    """The view-selection, zoom, seed and size options both benchmarks share."""
+    p.add_argument("--views", type=int, default=None, help="number of consecutive views (default all)")
+    p.add_argument("--first", type=int, default=None, help="first view (default: seed mod (n - N + 1))")
+    p.add_argument("--zoom", choices=("none", "centre", "random"), default="none")
+    p.add_argument("--zmin", type=float, default=1.0)
+    p.add_argument("--zmax", type=float, default=2.5)
+    p.add_argument("--no-peer", action="store_true", help="skip the pycolmap rows")
+    p.add_argument("--seeds", default="0", help="comma list of seeds (default 0)")
+    p.add_argument("--max-side", type=int, default=1024,
+                   help="downscale images to this long side first (default 1024)")
+    p.add_argument("--graph", default="auto")
+    p.add_argument("--json", type=Path, default=None, help="write all per-run results and the summary here")
+    p.add_argument("--work", type=Path, default=None, help="keep the generated scenes in this folder")
+    p.add_argument("-q", "--quiet", action="store_true")
+
+
+def parse_seeds(text: str) -> list[int]:
+    try:
+        return [int(s) for s in str(text).split(",") if s.strip()]
+    except ValueError:
+        raise UserError(f"--seeds must be a comma list of integers, got {text!r}") from None
+
+
+def parse_rows(names: list[str], no_peer: bool) -> list[str]:
+    unknown = [r for r in names if r not in ROWS]
+    if unknown:
+        raise UserError(f"unknown --methods {unknown}; choose from {', '.join(ROWS)}")
+    return [r for r in names if not (no_peer and r.startswith("pycolmap"))]
+
+
+@contextmanager
+def bench_workdir(args: argparse.Namespace, name: str, seed: int, prefix: str) -> Iterator[Path]:
+    """A fresh work folder: under --work (kept) or a temporary one (removed afterwards)."""
+    keep = getattr(args, "work", None) is not None
+    if keep:
+        work = Path(args.work) / f"{name}_{args.zoom}_s{seed}"
+        if work.exists():
+            shutil.rmtree(work)
+    else:
+        work = Path(tempfile.mkdtemp(prefix=prefix))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        yield work
+    finally:
+        if not keep:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+Measure = Callable[[BenchContext, str, dict], str]
+
+
+def bench_setting(name: str, seed: int, args: argparse.Namespace, rows: list[str], measure: Measure,
+                  logger: logging.Logger, prefix: str = "bench_",
+                  require_poses: bool = True) -> list[dict[str, Any]]:
+    """Run every row on one (dataset, seed) setting. `measure(ctx, row, rec)` fills `rec` and returns a
+    one-line summary for the log; an exception there is recorded as a failed run, never fatal."""
+    from pipelines.datasets import load_dataset
+
+    ds = load_dataset(name)
+    if require_poses and not ds.has_poses:
+        raise UserError(f"dataset {name} has no ground-truth poses")
+    idx = select_views(len(ds.views), args.views, args.first, seed)
+    out: list[dict[str, Any]] = []
+    with bench_workdir(args, name, seed, prefix) as work:
+        scene_dir, zds = make_bench_scene(ds, idx, work, args.zoom, args.zmin, args.zmax, seed, args.max_side)
+        ctx = BenchContext(name, seed, idx, [ds.views[k].name for k in idx], work, scene_dir, zds, ds, args)
+        for row in rows:
+            t0 = time.perf_counter()
+            rec: dict[str, Any] = {"dataset": name, "seed": seed, "views": ctx.view_names, "zoom": args.zoom,
+                                   "row": row, "method": ROWS[row], "n_views": len(idx)}
+            try:
+                line = measure(ctx, row, rec)
+            except Exception as exc:  # noqa: BLE001 - one failing run must not end the benchmark
+                rec.update({"registered": 0, "ok": False, "message": f"{type(exc).__name__}: {exc}"})
+                line = f"failed ({rec['message']})"
+            rec["seconds"] = time.perf_counter() - t0
+            logger.info("%s seed %d %s: %s", name, seed, ROWS[row], line)
+            out.append(rec)
+    return out
+
+
+def run_all(args: argparse.Namespace, rows: list[str], measure: Measure, logger: logging.Logger,
+            prefix: str, require_poses: bool = True) -> tuple[list[int], list[dict[str, Any]]]:
+    """Every dataset x seed -> (seeds, all run records)."""
+    seeds = parse_seeds(args.seeds)
+    records: list[dict[str, Any]] = []
+    for name in args.datasets:
+        for seed in seeds:
+            records += bench_setting(name, seed, args, rows, measure, logger, prefix, require_poses)
+    return seeds, records
+
+
+def write_results(args: argparse.Namespace, summary: list[dict[str, Any]], records: list[dict[str, Any]]) -> None:
+    if args.json:
+        write_json(args.json, {"protocol": vars(args), "summary": summary, "runs": records})
