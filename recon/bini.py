@@ -568,7 +568,7 @@ class _AggregationMG:
     edges (predicted discontinuities) are never merged.
     """
 
-    STALE_CG_MARGIN = 6
+    STALE_CG_MARGIN = 10
     COARSE_LU_MAX = 20000
     FAST_CG = 3
 
@@ -604,7 +604,7 @@ class _AggregationMG:
         The aggregation is rebuilt when an edge inside an aggregate has weakened below theta / 3
         (a new discontinuity, which a stale aggregate straddles) and either the last solve with a
         stale hierarchy needed at least `STALE_CG_MARGIN` more CG iterations than the one after
-        the last rebuild (a rebuild costs about as much as that many iterations), or that has
+        the last rebuild (a rebuild costs about as much as 7-10 iterations at 1 MP), or that has
         happened before in this run (then every such change triggers a rebuild, unless the last
         solve took at most `FAST_CG` iterations: then the hierarchy is good enough)."""
         ratio = self._strength_ratio(self.fine, w, sums)

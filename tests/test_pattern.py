@@ -25,17 +25,19 @@ def _render_board(cam: Intrinsics, rvec, tvec, squares=(10, 7), square_px=40) ->
     return cv2.warpPerspective(board, H, (cam.width, cam.height), flags=cv2.INTER_AREA, borderValue=0.5)
 
 
+POSES = [
+    ([0.3, -0.2, 0.05], [-4.0, -2.5, 14.0]),
+    ([-0.25, 0.3, -0.1], [-3.5, -3.0, 13.0]),
+    ([0.1, 0.45, 0.2], [-4.5, -2.0, 15.0]),
+    ([-0.4, -0.1, 0.3], [-3.0, -3.0, 12.5]),
+    ([0.2, 0.2, -0.3], [-4.0, -2.0, 13.5]),
+    ([0.05, -0.45, 0.1], [-3.5, -2.5, 14.5]),
+]
+
+
 def test_synthetic_board_recovers_K():
     cam = Intrinsics(520.0, 515.0, 322.4, 236.1, 640, 480)
-    poses = [
-        ([0.3, -0.2, 0.05], [-4.0, -2.5, 14.0]),
-        ([-0.25, 0.3, -0.1], [-3.5, -3.0, 13.0]),
-        ([0.1, 0.45, 0.2], [-4.5, -2.0, 15.0]),
-        ([-0.4, -0.1, 0.3], [-3.0, -3.0, 12.5]),
-        ([0.2, 0.2, -0.3], [-4.0, -2.0, 13.5]),
-        ([0.05, -0.45, 0.1], [-3.5, -2.5, 14.5]),
-    ]
-    images = [_render_board(cam, r, t) for r, t in poses]
+    images = [_render_board(cam, r, t) for r, t in POSES]
     result = calibrate_pattern(images, pattern_size=(9, 6))
     assert result.intrinsics is not None and len(result.used) >= 5  # one pose may put the board partly outside
     est = result.intrinsics
@@ -49,15 +51,6 @@ def test_too_few_boards_gives_no_intrinsics():
     result = calibrate_pattern([blank, blank])
     assert result.intrinsics is None and len(result.rejected) == 2 and result.confidence == 0.0
 
-
-POSES = [
-    ([0.3, -0.2, 0.05], [-4.0, -2.5, 14.0]),
-    ([-0.25, 0.3, -0.1], [-3.5, -3.0, 13.0]),
-    ([0.1, 0.45, 0.2], [-4.5, -2.0, 15.0]),
-    ([-0.4, -0.1, 0.3], [-3.0, -3.0, 12.5]),
-    ([0.2, 0.2, -0.3], [-4.0, -2.0, 13.5]),
-    ([0.05, -0.45, 0.1], [-3.5, -2.5, 14.5]),
-]
 
 
 def _render_charuco(cam: Intrinsics, spec: CharucoSpec, rvec, tvec, px_per_unit=100) -> np.ndarray:
