@@ -179,6 +179,14 @@ def run_all(args: argparse.Namespace, rows: list[str], measure: Measure, logger:
     return seeds, records
 
 
+def group_runs(records: list[dict[str, Any]]) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """Run records grouped by (dataset, row), in first-seen order (one summary row each)."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in records:
+        groups.setdefault((r["dataset"], r["row"]), []).append(r)
+    return groups
+
+
 def write_results(args: argparse.Namespace, summary: list[dict[str, Any]], records: list[dict[str, Any]]) -> None:
     if args.json:
         write_json(args.json, {"protocol": vars(args), "summary": summary, "runs": records})

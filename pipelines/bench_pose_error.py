@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 
 from pipelines._common import cli_entry, setup_logging
-from pipelines.bench_common import (ROWS, BenchContext, add_protocol_arguments, make_bench_scene, ours_options,
-                                    parse_rows, run_all, select_views, write_results)
+from pipelines.bench_common import (ROWS, BenchContext, add_protocol_arguments, group_runs, make_bench_scene,
+                                    ours_options, parse_rows, run_all, select_views, write_results)
 
 __all__ = ["ROWS", "make_bench_scene", "ours_options", "select_views", "summarise", "markdown_table", "main"]
 
@@ -99,11 +99,8 @@ def measure_pose(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
 
 def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (dataset, method): aggregates over seeds."""
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for r in records:
-        groups.setdefault((r["dataset"], r["row"]), []).append(r)
     rows = []
-    for (ds, row), rs in groups.items():
+    for (ds, row), rs in group_runs(records).items():
         good = [r for r in rs if "max_rel_rot_deg" in r]
         n_views = rs[0]["n_views"]
         rows.append({

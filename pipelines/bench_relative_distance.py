@@ -25,8 +25,8 @@ import numpy as np
 
 from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
 from pipelines._common import UserError, cli_entry, setup_logging
-from pipelines.bench_common import ROWS, BenchContext, add_protocol_arguments, ours_options, parse_rows, run_all, \
-    write_results
+from pipelines.bench_common import ROWS, BenchContext, add_protocol_arguments, group_runs, ours_options, parse_rows, \
+    run_all, write_results
 
 logger = logging.getLogger("pipelines.bench_relative_distance")
 
@@ -164,11 +164,9 @@ def measure_distances(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
 
 
 def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for r in records:
-        groups.setdefault((r["dataset"], r["row"]), []).append(r)
+    """One row per (dataset, method): aggregates over seeds."""
     rows = []
-    for (ds, row), rs in groups.items():
+    for (ds, row), rs in group_runs(records).items():
         sp = [r["sparse"]["median_rel_dist_err"] for r in rs if r.get("sparse")]
         de = [r["dense"]["median_rel_dist_err"] for r in rs if r.get("dense")]
         rows.append({"dataset": ds, "method": ROWS[row], "runs": len(rs), "failed": sum(not r.get("ok") for r in rs),

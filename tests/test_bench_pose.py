@@ -121,3 +121,17 @@ def test_target_sparse_regime_own_intrinsics(shared_datasets, tmp_path):
             assert r["max_rel_rot_deg"] <= 2.0
             if centre_limit is not None:
                 assert r["max_centre_err_pct"] <= centre_limit
+
+
+@pytest.mark.slow
+def test_target_zoomed_4_views_own_intrinsics(shared_datasets, tmp_path):
+    """The calibrate chain's intrinsics held fixed: centred zoom <= 1 deg, <= 1 %; random-point zoom
+    <= 2 deg, <= 3 % (seed 3 of the centred zoom is the facade set whose line terms once biased the
+    focal lengths by -11 %; seed 0 of the random zoom once fell back to the prior)."""
+    for zoom, rot, centre, seeds in (("centre", 1.0, 1.0, "0,3"), ("random", 2.0, 3.0, "0,3")):
+        doc = _bench(["herzjesu", "--views", "4", "--zoom", zoom, "--methods", "ours-calib", "--seeds", seeds],
+                     tmp_path)
+        for r in doc["runs"]:
+            assert r["registered"] == 4
+            assert r["max_rel_rot_deg"] <= rot and r["max_centre_err_pct"] <= centre, (zoom, r["seed"])
+            assert all(s == "multiview" for s in r["sources"].values())
