@@ -19,7 +19,10 @@ Pipeline (at a working resolution, long side <= `max_side`; results scaled back 
    test on the covariance) by more than `pp_min_offset` of the image, and each image keeps it
    only if it is bounded (sigma < `pp_max_sigma`); otherwise all stay at the centre. Deciding
    for the set avoids the common-mode bias a partial reset causes. The final focal lengths
-   come from the point reprojections with those principal points held.
+   come from the point reprojections with those principal points held. The winning start's
+   estimated principal points must then also explain the tracks alone better than the same start
+   with every principal point at the centre (a model comparison that catches line terms which
+   slide all principal points and focal lengths together); otherwise the centred model is used.
 5. The hypothesis that explains the data best (truncated reprojection + line error over the same
    tracks and segments) wins.
 
@@ -568,6 +571,7 @@ class _Hypothesis:
     regs: np.ndarray
     unconstrained: dict[int, str]
     score: float = math.inf
+    pp_check: dict[str, Any] | None = None  # the tracks-only model comparison, when it ran
 
 
 def _prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intrinsics]) -> _Prepared:
@@ -1053,10 +1057,14 @@ def _check_principal_points_by_points(prep: _Prepared, best: "_Hypothesis", hyps
     margin = opt.pp_points_chi2_per_image * n_free * sigma2
     logger.debug("principal points by the tracks: estimated %.1f px^2, centre %.1f px^2 (margin %.1f)",
                  score_est, score_centre, margin)
-    if score_centre <= score_est + margin:
+    check = {"tracks_cost_estimated_px2": score_est, "tracks_cost_centre_px2": score_centre, "margin_px2": margin,
+             "kept_estimated": score_centre > score_est + margin}
+    if not check["kept_estimated"]:
         logger.info("multi-view: the estimated principal points do not explain the tracks better than the "
                     "centre (%.1f vs %.1f px^2); they stay at the centre", score_est, score_centre)
+        alt.pp_check = check
         return alt
+    best.pp_check = check
     return best
 
 
@@ -1117,6 +1125,7 @@ def _result(prep: _Prepared, best: _Hypothesis, known: dict[int, Intrinsics], al
         "reference_image": int(best.reference),
         "hypothesis": best.name,
         "hypothesis_scores": {h.name: h.score for h in all_hyps},
+        "principal_point_check": best.pp_check,
         "seconds": timings,
     }
     logger.info("multiview: %d/%d images calibrated (%s start), %d points, rms %.2f px, %.1f s",

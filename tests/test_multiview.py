@@ -86,6 +86,8 @@ def test_biased_line_terms_do_not_move_centred_principal_points(herzjesu, tmp_pa
     errs = _errors(ds, res)
     assert max(e.e_f for e in errs) <= 0.02
     assert not any(res.principal_point_estimated)
+    check = res.stats["principal_point_check"]
+    assert check["kept_estimated"] is False and check["tracks_cost_centre_px2"] <= check["tracks_cost_estimated_px2"] + check["margin_px2"]
 
 
 # --- the targets (slow) ------------------------------------------------------------------
