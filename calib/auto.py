@@ -4,8 +4,9 @@ The automatic chain, per image, takes the first source that answers:
 given intrinsics (a file or `known`) > EXIF > DM-Calib (only when weights are configured) >
 multi-view self-calibration (when >= 2 images overlap; images already resolved anchor it; taken
 when its confidence >= 0.2) > vanishing points (two or more orthogonal directions, confidence >= 0.3)
-> a multi-view estimate of lower confidence (its focal sigma is still <= 15 %) > a field-of-view prior (`calib.prior`, always flagged as a guess). Each result records its source,
-a confidence in [0, 1] and the values of every other candidate that was computed (in "auto" the
+> a multi-view estimate of lower confidence (its focal sigma is still <= 15 %) > a field-of-view
+prior (`calib.prior`, always flagged as a guess). Each result records its source, a confidence
+in [0, 1] and the values of every other candidate that was computed (in "auto" the
 vanishing-point estimate of every image is computed as a cross-check: a multi-view focal that
 disagrees with a confident one by more than 30 % keeps its value with half the confidence, and a
 low-confidence one that a confident one confirms within 5 % is taken).
