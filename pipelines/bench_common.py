@@ -39,7 +39,6 @@ class BenchContext:
     work: Path
     scene_dir: Path
     zds: Any  # pipelines.datasets.Dataset of the zoomed copies (exact K and poses)
-    source: Any  # the original pipelines.datasets.Dataset
     args: argparse.Namespace
 
 
@@ -58,15 +57,20 @@ def select_views(n: int, count: int | None, first: int | None, seed: int) -> lis
 def make_bench_scene(ds, indices: list[int], work: Path, zoom: str, zmin: float, zmax: float, seed: int,
                      max_side: int | None):
     """Zoomed (or plain, downscaled) copy of the chosen views laid out as a SCENE_DIR, plus a
-    separate gt_intrinsics.json. Returns (scene_dir, zoomed Dataset)."""
+    separate gt_intrinsics.json. Returns (scene_dir, zoomed Dataset); with zoom "none" the returned
+    views keep their gt depth maps (a plain downscale leaves them valid), zoomed ones have none."""
     from pipelines.datasets import write_scene_dir, zoom_dataset
 
     sub = ds.subset(indices)
-    if zoom == "none":
+    plain = zoom == "none"
+    if plain:
         zmin = zmax = 1.0
         zoom = "centre"
     zds = zoom_dataset(sub, work / "src", mode=zoom, zmin=zmin, zmax=zmax, seed=seed, max_side=max_side)
     scene_dir = write_scene_dir(zds, work / "scene", with_gt=True, with_intrinsics=False)
+    if plain:
+        for v, orig in zip(zds.views, sub.views):
+            v.depth_path = orig.depth_path
     write_json(work / "gt_intrinsics.json",
                {v.name: dict(v.intrinsics.to_dict(), source="given (ground truth)", confidence=1.0)
                 for v in zds.views})
@@ -152,7 +156,7 @@ def bench_setting(name: str, seed: int, args: argparse.Namespace, rows: list[str
     out: list[dict[str, Any]] = []
     with bench_workdir(args, name, seed, prefix) as work:
         scene_dir, zds = make_bench_scene(ds, idx, work, args.zoom, args.zmin, args.zmax, seed, args.max_side)
-        ctx = BenchContext(name, seed, idx, [ds.views[k].name for k in idx], work, scene_dir, zds, ds, args)
+        ctx = BenchContext(name, seed, idx, [ds.views[k].name for k in idx], work, scene_dir, zds, args)
         for row in rows:
             t0 = time.perf_counter()
             rec: dict[str, Any] = {"dataset": name, "seed": seed, "views": ctx.view_names, "zoom": args.zoom,

@@ -137,10 +137,7 @@ def measure_distances(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
     from recon.colmap import run_pycolmap_sfm
 
     a = ctx.args
-    gt_views = {v.name: v for v in ctx.zds.views}
-    if a.zoom == "none":  # unzoomed copies (maybe downscaled): the gt depth maps still apply
-        for v, k in zip(ctx.zds.views, ctx.indices):
-            v.depth_path = ctx.source.views[k].depth_path
+    gt_views = {v.name: v for v in ctx.zds.views}  # gt depth only where it still applies (no zoom)
     if row.startswith("pycolmap"):
         known = [v.intrinsics for v in ctx.zds.views] if row == "pycolmap-gt" else None
         res = run_pycolmap_sfm([v.path for v in ctx.zds.views], known_intrinsics=known,
