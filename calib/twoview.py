@@ -51,24 +51,35 @@ class PairGeometry:
         return len(self.matches)
 
 
-def extract_features(gray: np.ndarray, max_features: int = 4000, contrast_threshold: float = 0.015) -> Features:
-    """SIFT (OpenCV) with RootSIFT descriptors on a (H, W) float [0, 1] or uint8 image."""
+def detect_rootsift(gray_u8: np.ndarray, max_features: int, contrast_threshold: float,
+                    mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """OpenCV SIFT on a (H, W) uint8 image -> (keypoints (N, 2) float64 OpenCV pixels, RootSIFT
+    descriptors (N, 128) float32 with unit L2 norm, keypoint sizes (N,) float64 px). `mask` (H, W)
+    bool limits detection. The one detector of the project (calibration and reconstruction)."""
     import cv2
 
-    gray = np.asarray(gray)
-    if gray.dtype != np.uint8:
-        gray = np.clip(np.round(gray * 255.0), 0, 255).astype(np.uint8)
-    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast_threshold)
-    kps, desc = sift.detectAndCompute(gray, None)
-    h, w = gray.shape[:2]
+    sift = cv2.SIFT_create(nfeatures=int(max_features), contrastThreshold=contrast_threshold)
+    cv_mask = None if mask is None else (np.asarray(mask, dtype=np.uint8) * 255)
+    kps, desc = sift.detectAndCompute(gray_u8, cv_mask)
     if desc is None or len(kps) == 0:
-        return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32), w, h, np.zeros(0))
+        return np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0)
+    # RootSIFT: L1-normalise, square root -> unit L2 norm
     desc = desc.astype(np.float32)
     desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
     desc = np.sqrt(desc)
-    pts = np.array([k.pt for k in kps], dtype=np.float64)
     # OpenCV keypoints use pixel centres at integers already (same convention as the project)
-    return Features(pts, desc, w, h, np.array([k.size for k in kps]))
+    pts = np.array([k.pt for k in kps], dtype=np.float64)
+    return pts, desc, np.array([k.size for k in kps], dtype=np.float64)
+
+
+def extract_features(gray: np.ndarray, max_features: int = 4000, contrast_threshold: float = 0.015) -> Features:
+    """SIFT (OpenCV) with RootSIFT descriptors on a (H, W) float [0, 1] or uint8 image."""
+    gray = np.asarray(gray)
+    if gray.dtype != np.uint8:
+        gray = np.clip(np.round(gray * 255.0), 0, 255).astype(np.uint8)
+    h, w = gray.shape[:2]
+    pts, desc, scales = detect_rootsift(gray, max_features, contrast_threshold)
+    return Features(pts, desc, w, h, scales)
 
 
 class DescriptorIndex:

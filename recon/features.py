@@ -60,23 +60,12 @@ def extract_features(image: np.ndarray, max_features: int = 8000, mask: np.ndarr
 
     `mask` (H, W) bool limits detection (e.g. to the foreground of an object on black).
     """
-    import cv2
+    from calib.twoview import detect_rootsift
 
     gray = _to_gray_uint8(image)
     h, w = gray.shape
-    sift = cv2.SIFT_create(nfeatures=int(max_features), contrastThreshold=0.02)
-    cv_mask = None if mask is None else (np.asarray(mask, dtype=np.uint8) * 255)
-    kps, desc = sift.detectAndCompute(gray, cv_mask)
-    if desc is None or len(kps) == 0:
-        return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0, np.float32), (w, h))
-    pts = np.array([kp.pt for kp in kps], dtype=np.float64)
-    scales = np.array([kp.size for kp in kps], dtype=np.float32)
-    # RootSIFT: L1-normalise, square root -> unit L2 norm.
-    desc = desc.astype(np.float32)
-    desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
-    desc = np.sqrt(desc)
-    # OpenCV's keypoint coordinates put pixel centres at integers already (no shift needed).
-    return Features(pts, desc, scales, (w, h))
+    pts, desc, scales = detect_rootsift(gray, max_features, 0.02, mask)
+    return Features(pts, desc, scales.astype(np.float32), (w, h))
 
 
 def match_features(
