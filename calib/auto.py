@@ -17,19 +17,22 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
+from calib import estimators
+from calib import registry as _registry
 from calib.camera import Intrinsics
+from calib.prior import PRIOR_CONFIDENCE, PRIOR_HFOV_LONG_SIDE_DEG, prior_intrinsics
 
 logger = logging.getLogger(__name__)
 
-from calib.prior import PRIOR_CONFIDENCE, PRIOR_HFOV_LONG_SIDE_DEG, prior_intrinsics
-
-METHODS = ("auto", "file", "exif", "dmcalib", "multiview", "vanishing", "pattern", "prior")
+#: "auto" and every registered method (calib.registry)
+METHODS = ("auto", *_registry.names())
 
 __all__ = [
     "CalibrationResult", "CalibrationError", "calibrate", "prior_intrinsics", "read_intrinsics_file",
@@ -157,6 +160,13 @@ def _candidate(cam: Intrinsics | None, confidence: float, note: str = "") -> dic
     return {"intrinsics": None if cam is None else cam.to_dict(), "confidence": float(confidence), "note": note}
 
 
+def _weights_configured(options: dict[str, Any], method_name: str) -> bool:
+    from calib import registry
+
+    spec = registry.get(method_name)
+    return options.get("dmcalib_weights") is not None or bool(spec.weights_env and os.environ.get(spec.weights_env))
+
+
 def calibrate(
     images: Sequence[Any],
     method: str = "auto",
@@ -170,125 +180,110 @@ def calibrate(
     charuco: Any = None,
     multiview_options: Any = None,
     vanishing_candidates: bool = True,
+    **method_options: Any,
 ) -> list[CalibrationResult]:
     """Per-image intrinsics (in each image's pixel frame as `read_image` returns it).
 
     images: paths, LoadedImages or arrays (arrays are named image_000, ...).
-    method: "auto" (the chain in the module docstring) or one source alone: "file", "exif",
-    "dmcalib", "multiview", "vanishing", "pattern" (one camera for the whole chessboard or
-    ChArUco set; `charuco=calib.pattern.CharucoSpec(...)`) or "prior". A single method that
-    cannot answer for an image falls back to the prior, flagged.
+    method: "auto" (the chain in the module docstring) or one registered method alone
+    (`calib.registry`: "file", "exif", "dmcalib", "multiview", "vanishing", "pattern" (one camera
+    for the whole chessboard or ChArUco set; `charuco=calib.pattern.CharucoSpec(...)`), "prior",
+    or any method registered later). A single method that cannot answer for an image falls back
+    to the prior, flagged.
     intrinsics_file / known: given intrinsics by file name; they win in "auto" and anchor the
     multi-view calibration of the others. max_side: working resolution (long side, px) of the
     geometric estimators. vanishing_candidates: in "auto", also record the vanishing-point
     estimate of images another source answered (a cross-check; ~1 s per image).
-    dmcalib_weights: the learned calibrator's checkpoints; not available in this version.
+    dmcalib_weights (or the DMCALIB_WEIGHTS environment variable): the learned calibrator's
+    checkpoint folder; in "auto" it is used only when configured. Further keyword options
+    (`dmcalib_base`, `device`, `steps`, `ensemble`, ...) are passed to the registered method.
     """
-    if method not in METHODS:
+    from calib import registry
+
+    if method != "auto" and method not in registry.names():
         raise CalibrationError(f"unknown calibration method {method!r}; choose from {', '.join(METHODS)}")
     if len(images) == 0:
         raise CalibrationError("no images to calibrate")
-    if method == "dmcalib" or dmcalib_weights is not None:
-        raise CalibrationError(
-            "the DM-Calib diffusion calibrator is not available in this version yet; "
-            "use --method auto (EXIF, multi-view, vanishing points, prior) meanwhile"
-        )
     names, sizes, inputs = _names_and_sizes(images)
     n = len(images)
     given: dict[str, Intrinsics] = dict(known or {})
     if intrinsics_file is not None:
         given.update(read_intrinsics_file(intrinsics_file))
+    options: dict[str, Any] = dict(method_options, given=given, dmcalib_weights=dmcalib_weights, max_side=max_side,
+                                   prior_hfov_deg=prior_hfov_deg, pattern_size=pattern_size, charuco=charuco,
+                                   multiview_options=multiview_options)
     chosen: list[tuple[Intrinsics, str, float] | None] = [None] * n
     candidates: list[dict[str, dict[str, Any]]] = [dict() for _ in range(n)]
     notes: list[list[str]] = [[] for _ in range(n)]
+
+    def request(known_: dict[int, Intrinsics] | None = None) -> registry.CalibrationRequest:
+        return registry.CalibrationRequest(inputs, names, sizes, dict(known_ or {}), options)
 
     def take(k: int, cam: Intrinsics, source: str, confidence: float) -> None:
         if chosen[k] is None:
             chosen[k] = (cam, source, confidence)
 
+    def record(k: int, source: str, est: Any, note_failure: bool = False) -> None:
+        candidates[k][source] = _candidate(est.intrinsics, est.confidence, est.note)
+        if est.intrinsics is not None:
+            take(k, est.intrinsics, source, est.confidence)
+        elif note_failure:
+            notes[k].append(est.note)
+
     if method in ("auto", "file"):
-        for k, name in enumerate(names):
-            cam = given.get(name)
-            if cam is None:
-                continue
-            if (cam.width, cam.height) != sizes[k]:
-                notes[k].append(
-                    f"given intrinsics are for {cam.width}x{cam.height}; rescaled to the image's {sizes[k][0]}x{sizes[k][1]}"
-                )
-                cam = cam.resized_to(*sizes[k])
-            candidates[k]["file"] = _candidate(cam, 1.0)
-            take(k, cam, "file", 1.0)
+        for k, est in enumerate(registry.get("file").estimate(request())):
+            if est is not None:
+                if est.note:
+                    notes[k].append(est.note)
+                candidates[k]["file"] = _candidate(est.intrinsics, est.confidence)
+                take(k, est.intrinsics, "file", est.confidence)
 
     if method in ("auto", "exif"):
-        from calib.exif import intrinsics_from_exif
+        for k, est in enumerate(registry.get("exif").estimate(request())):
+            if est is not None:
+                record(k, "exif", est)
 
-        for k, image in enumerate(inputs):
-            if not isinstance(image, Path):
-                continue
-            try:
-                cam = intrinsics_from_exif(image)
-            except Exception as exc:  # noqa: BLE001 - unreadable metadata falls down the chain
-                logger.warning("%s: EXIF could not be read (%s)", names[k], exc)
-                cam = None
-            if cam is not None:
-                candidates[k]["exif"] = _candidate(cam, 0.8)
-                take(k, cam, "exif", 0.8)
+    if method == "dmcalib" or (method == "auto" and _weights_configured(options, "dmcalib")):
+        open_ = [k for k in range(n) if chosen[k] is None]
+        if open_:
+            for k, est in enumerate(registry.get("dmcalib").estimate(request())):
+                if est is not None and k in open_:
+                    record(k, "dmcalib", est, note_failure=True)
 
     if method == "pattern":
-        from calib.pattern import calibrate_pattern
-
-        result = calibrate_pattern(inputs, pattern_size=pattern_size, charuco=charuco)
-        for k in range(n):
-            if k in result.used and result.intrinsics is not None:
-                note = f"{result.board}, rms {result.rms_px:.3f} px over {len(result.used)} views"
-                candidates[k]["pattern"] = _candidate(result.intrinsics, result.confidence, note)
-                take(k, result.intrinsics, "pattern", result.confidence)
-            elif result.intrinsics is not None and (result.intrinsics.width, result.intrinsics.height) == sizes[k]:
-                # same camera, board not usable in this view: the set's calibration still applies
-                note = f"{result.rejected.get(k, 'board not used')}; the set's calibration applies"
-                candidates[k]["pattern"] = _candidate(result.intrinsics, 0.5 * result.confidence, note)
-                take(k, result.intrinsics, "pattern", 0.5 * result.confidence)
-                notes[k].append(note)
-            else:
-                notes[k].append(result.rejected.get(k, "pattern calibration failed"))
+        for k, est in enumerate(registry.get("pattern").estimate(request())):
+            if est.intrinsics is None:
+                notes[k].append(est.note)
+                continue
+            record(k, "pattern", est)
+            if est.extra.get("partial"):
+                notes[k].append(est.note)
 
     vanishing: dict[int, Any] = {}
 
     def run_vanishing(k: int):
         if k not in vanishing:
-            from calib.vanishing import calibrate_vanishing
-
-            try:
-                vanishing[k] = calibrate_vanishing(inputs[k], max_side=max_side)
-            except Exception as exc:  # noqa: BLE001 - a failed estimator falls through to the prior
-                logger.warning("%s: vanishing-point calibration failed (%s)", names[k], exc)
-                vanishing[k] = None
+            vanishing[k] = estimators.vanishing_calibration(inputs[k], names[k], max_side)
         return vanishing[k]
 
     if method in ("auto", "multiview"):
         open_ = [k for k in range(n) if chosen[k] is None]
         if open_ and n >= 2:
-            from calib.multiview import MultiViewOptions, calibrate_multiview
-
             anchors = {k: chosen[k][0] for k in range(n) if chosen[k] is not None}
-            options = multiview_options or MultiViewOptions(max_side=max_side)
-            try:
-                mv = calibrate_multiview(inputs, options=options, known=anchors)
-            except Exception as exc:  # noqa: BLE001 - any failure falls down the chain
-                logger.warning("multi-view calibration failed (%s); falling back", exc)
-                mv = None
+            mv_request = request(anchors)
+            mv_estimates = estimators.multiview_estimates(mv_request, estimators.multiview_calibration(mv_request))
             for k in open_:
-                if mv is not None and mv.intrinsics[k] is not None:
-                    conf = mv.confidence[k]
-                    note = "principal point estimated" if mv.principal_point_estimated[k] else "principal point at the centre"
+                est = mv_estimates[k]
+                if est.intrinsics is not None:
+                    conf = est.confidence
                     if method == "auto" and vanishing_candidates:
                         vp = run_vanishing(k)
                         if vp is not None and vp.intrinsics is not None and vp.confidence >= 0.4:
-                            ratio = mv.intrinsics[k].fx / vp.intrinsics.fx
+                            ratio = est.intrinsics.fx / vp.intrinsics.fx
                             if max(ratio, 1 / ratio) > DISAGREEMENT_FACTOR:
                                 conf *= 0.5
                                 notes[k].append(
-                                    f"multiview focal {mv.intrinsics[k].fx:.1f} px disagrees with the vanishing-point "
+                                    f"multiview focal {est.intrinsics.fx:.1f} px disagrees with the vanishing-point "
                                     f"focal {vp.intrinsics.fx:.1f} px by {max(ratio, 1 / ratio):.2f}x; confidence halved"
                                 )
                             elif max(ratio, 1 / ratio) <= AGREEMENT_FACTOR and conf < MIN_MULTIVIEW_CONFIDENCE:
@@ -297,15 +292,14 @@ def calibrate(
                                     f"multiview focal confirmed by the vanishing points (within "
                                     f"{100 * (max(ratio, 1 / ratio) - 1):.1f} %); confidence raised to {conf:.2f}"
                                 )
-                    candidates[k]["multiview"] = _candidate(mv.intrinsics[k], conf, note)
+                    candidates[k]["multiview"] = _candidate(est.intrinsics, conf, est.note)
                     if conf >= MIN_MULTIVIEW_CONFIDENCE or method == "multiview":
-                        take(k, mv.intrinsics[k], "multiview", conf)
+                        take(k, est.intrinsics, "multiview", conf)
                     else:
                         notes[k].append(f"multiview: confidence {conf:.2f} too low (focal poorly constrained)")
                 else:
-                    reason = "multi-view calibration failed" if mv is None else mv.unconstrained.get(k, "not constrained")
-                    candidates[k]["multiview"] = _candidate(None, 0.0, reason)
-                    notes[k].append(f"multiview: {reason}")
+                    candidates[k]["multiview"] = _candidate(None, 0.0, est.note)
+                    notes[k].append(f"multiview: {est.note}")
         elif n < 2 and method in ("auto", "multiview"):
             msg = "multiview: needs at least two overlapping images"
             candidates[0]["multiview"] = _candidate(None, 0.0, msg)
@@ -317,17 +311,21 @@ def calibrate(
         for k in range(n):
             if chosen[k] is not None and not (method == "auto" and vanishing_candidates):
                 continue
-            vp = run_vanishing(k)
-            if vp is None:
+            est = estimators.vanishing_estimate(run_vanishing(k))
+            if est is None:
                 continue
-            note = f"{vp.n_orthogonal} orthogonal directions"
-            if vp.principal_point_estimated:
-                note += ", principal point estimated"
-            candidates[k]["vanishing"] = _candidate(vp.intrinsics, vp.confidence, note)
-            if vp.intrinsics is not None and vp.confidence >= MIN_VANISHING_CONFIDENCE:
-                take(k, vp.intrinsics, "vanishing", vp.confidence)
+            candidates[k]["vanishing"] = _candidate(est.intrinsics, est.confidence, est.note)
+            if est.intrinsics is not None and est.confidence >= MIN_VANISHING_CONFIDENCE:
+                take(k, est.intrinsics, "vanishing", est.confidence)
             elif chosen[k] is None:
-                notes[k].append(f"vanishing: {vp.n_orthogonal} orthogonal directions, confidence {vp.confidence:.2f}")
+                notes[k].append(f"vanishing: {est.extra['n_orthogonal']} orthogonal directions, "
+                                f"confidence {est.confidence:.2f}")
+
+    if method not in ("auto", "file", "exif", "dmcalib", "pattern", "multiview", "vanishing", "prior"):
+        # a method registered beyond the built-in chain: run it alone
+        for k, est in enumerate(registry.get(method).estimate(request())):
+            if est is not None:
+                record(k, method, est, note_failure=True)
 
     if method == "auto":
         # a multi-view estimate below the confidence threshold (focal sigma 4-15 %) is still a
@@ -339,15 +337,14 @@ def calibrate(
                 take(k, Intrinsics.from_dict(mv_cand["intrinsics"]), "multiview", float(mv_cand["confidence"]))
 
     results = []
-    for k in range(n):
-        prior = prior_intrinsics(*sizes[k], hfov_long_side_deg=prior_hfov_deg)
-        candidates[k]["prior"] = _candidate(prior, PRIOR_CONFIDENCE, f"guess: {prior_hfov_deg:g} deg across the long side")
+    for k, prior in enumerate(registry.get("prior").estimate(request())):
+        candidates[k]["prior"] = _candidate(prior.intrinsics, prior.confidence, prior.note)
         if chosen[k] is None:
             if method not in ("auto", "prior"):
                 notes[k].append(f"{method} could not calibrate this image; using the field-of-view prior")
             if method != "prior":
                 logger.warning("%s: no estimator could calibrate this image; using the field-of-view prior (a guess)", names[k])
-            chosen[k] = (prior, "prior", PRIOR_CONFIDENCE)
+            chosen[k] = (prior.intrinsics, "prior", prior.confidence)
         cam, source, confidence = chosen[k]
         results.append(CalibrationResult(names[k], cam, source, float(np.clip(confidence, 0.0, 1.0)), candidates[k], notes[k]))
     return results

@@ -20,15 +20,25 @@ logger = logging.getLogger(__name__)
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="calibrate", description=__doc__.split("\n")[0])
     p.add_argument("inputs", nargs="+", type=Path, help="image files and/or folders of images")
+    from calib import registry
+    from calib.auto import METHODS
+
     p.add_argument(
         "--method",
         default="auto",
-        choices=("auto", "file", "exif", "dmcalib", "multiview", "vanishing", "pattern", "prior"),
-        help="auto: given file > EXIF > DM-Calib (with weights) > multi-view > vanishing points > prior",
+        choices=METHODS,
+        help="auto: given file > EXIF > DM-Calib (with weights) > multi-view > vanishing points > prior; "
+             + registry.help_text(),
     )
     p.add_argument("-o", "--output", type=Path, help="write intrinsics JSON here")
     p.add_argument("--intrinsics", type=Path, help="known intrinsics (intrinsics.json format); they win in auto")
-    p.add_argument("--dmcalib-weights", type=Path, help="folder with the released DM-Calib checkpoints")
+    p.add_argument("--weights", "--dmcalib-weights", dest="dmcalib_weights", type=Path, default=None,
+                   help="folder with the released DM-Calib checkpoints (default: $DMCALIB_WEIGHTS)")
+    p.add_argument("--base", dest="dmcalib_base", type=Path, default=None,
+                   help="local Stable Diffusion 2.1 folder for DM-Calib (default: $DMCALIB_BASE)")
+    p.add_argument("--device", default="cpu", help="torch device of the learned calibrator (cpu, cuda)")
+    p.add_argument("--steps", type=int, default=20, help="DM-Calib denoising steps")
+    p.add_argument("--ensemble", type=int, default=3, help="DM-Calib ensemble size")
     p.add_argument("--pattern-size", default="9x6", help="chessboard inner corners COLSxROWS (method pattern)")
     p.add_argument("--board", choices=("chessboard", "charuco"), default="chessboard", help="pattern type (method pattern)")
     p.add_argument("--charuco-squares", default="7x5", help="ChArUco squares COLSxROWS (--board charuco)")
@@ -120,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
         pattern_size=(cols, rows),
         charuco=charuco,
         prior_hfov_deg=args.prior_hfov,
+        **({} if args.dmcalib_weights is None and args.method != "dmcalib" else
+           {"dmcalib_base": args.dmcalib_base, "device": args.device, "steps": args.steps, "ensemble": args.ensemble}),
     )
     if args.json:
         import json

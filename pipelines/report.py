@@ -18,32 +18,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from pipelines._common import write_json
+from recon.export import pair_table
 
 logger = logging.getLogger("pipelines.report")
-
-
-def _pair_table(result) -> list[dict[str, Any]]:
-    names = [v.name for v in result.views]
-    used = {(min(p.i, p.j), max(p.i, p.j)): p for p in result.pointmaps.pairs}
-    rows = []
-    for (a, b), geo in sorted(result.pointmaps.geometries.items()):
-        row: dict[str, Any] = {
-            "i": names[a], "j": names[b],
-            "matches": geo.num_matches, "inliers": geo.num_inliers,
-            "median_tri_angle_deg": round(float(geo.median_tri_angle_deg), 3),
-        }
-        if (a, b) in used:
-            row["status"] = "used"
-            row["generator"] = used[(a, b)].info.get("generator", result.pointmaps.method)
-            row["valid_fraction_i"] = round(float(used[(a, b)].valid_i.mean()), 4)
-        elif (a, b) in set(getattr(result.pointmaps, "sparse_only", [])):
-            row["status"] = "matched"
-            row["reason"] = "verified; matches used by the refinement only (not among the strongest partners)"
-        else:
-            row["status"] = "dropped"
-            row["reason"] = result.pointmaps.dropped.get(f"{a}_{b}", geo.reason)
-        rows.append(row)
-    return rows
 
 
 def evaluate_against_gt(result, scene_dir: Path | None) -> dict[str, Any]:
@@ -147,7 +124,7 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
         "images": images,
         "skipped": dict(result.skipped),
         "ignored_files": list(ignored),
-        "pair_graph": {"graph": opts.graph, "generator": result.pointmaps.method, "pairs": _pair_table(result)},
+        "pair_graph": {"graph": opts.graph, "generator": result.pointmaps.method, "pairs": pair_table(result)},
         "alignment": {
             "loss": float(scene.loss),
             "iterations": opt.get("iterations"),

@@ -17,6 +17,7 @@ All writers go through a temporary file + rename, so an interrupted write leaves
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import tempfile
 from pathlib import Path
@@ -248,3 +249,39 @@ def write_depth(out_dir: str | Path, stem: str, depth: np.ndarray) -> tuple[Path
             raise OSError(f"could not encode {png}")
         Path(tmp).write_bytes(buf.tobytes())
     return npy, png
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Convert numpy types, dataclasses with to_json(), Paths and containers for json.dump."""
+    if hasattr(obj, "to_json") and callable(obj.to_json):
+        return to_jsonable(obj.to_json())
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def write_json(path: str | Path, data: Any) -> Path:
+    """Write JSON atomically (temporary name, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(to_jsonable(data), fh, indent=2)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return path

@@ -171,7 +171,8 @@ def test_existing_output_and_unavailable_generator(tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
     assert (out / "keep.txt").read_text() == "mine"
     assert main([str(scene), "-o", str(tmp_path / "o2"), "-q", "--pointmaps", "dust3r"]) == 2
-    assert "not available yet" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "needs its checkpoint" in err and "--dust3r-weights" in err
     assert main([str(scene), "-o", str(tmp_path / "o3"), "-q", "--pointmaps", "depth"]) == 2
     assert "--depth-dir" in capsys.readouterr().err
 
@@ -252,7 +253,7 @@ def test_intrinsics_from_the_calibrate_chain(tmp_path, monkeypatch):
 def test_free_focal_alignment_failure_falls_back(tmp_path, monkeypatch):
     """--optimize-focal: when the alignment cannot work with free focal lengths, it is redone with
     the initial ones and the bundle adjustment still frees them."""
-    import pipelines.run_sparse_recon as mod
+    import recon.pipeline as mod
 
     scene = write_scene(tmp_path / "s", n=3)
     real = mod._align
@@ -313,7 +314,7 @@ def test_prior_guess_intrinsics_are_refined(tmp_path, monkeypatch):
 
 
 def test_alignment_failure_falls_back_to_incremental_registration(tmp_path, monkeypatch):
-    import pipelines.run_sparse_recon as mod
+    import recon.pipeline as mod
 
     scene = write_scene(tmp_path / "s", n=4)
 
