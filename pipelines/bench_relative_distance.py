@@ -24,6 +24,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
+from calib.geometry import triangulate_observations
 from pipelines._common import UserError, cli_entry, setup_logging
 from pipelines.bench_common import ROWS, BenchContext, add_protocol_arguments, group_runs, ours_options, parse_rows, \
     run_all, write_results
@@ -38,20 +39,9 @@ def triangulate_with(obs: Sequence[Sequence[tuple[int, float, float]]], cams: Se
     """Linear triangulation of each point's observations [(camera index, u, v)] (OpenCV pixels)
     with the given cameras -> (N, 3) world points (NaN where fewer than 2 observations)."""
     P = [np.linalg.inv(np.asarray(T))[:3, :4] for T in c2w]
-    out = np.full((len(obs), 3), np.nan)
-    for n, ob in enumerate(obs):
-        if len(ob) < 2:
-            continue
-        rows = []
-        for k, u, v in ob:
-            K = cams[k]
-            x, y = (u - K.cx) / K.fx, (v - K.cy) / K.fy
-            rows += [x * P[k][2] - P[k][0], y * P[k][2] - P[k][1]]
-        _, _, Vt = np.linalg.svd(np.array(rows))
-        X = Vt[-1]
-        if abs(X[3]) > 1e-12:
-            out[n] = X[:3] / X[3]
-    return out
+    xn = [np.array([((u - cams[k].cx) / cams[k].fx, (v - cams[k].cy) / cams[k].fy) for k, u, v in ob]).reshape(-1, 2)
+          for ob in obs]
+    return triangulate_observations(xn, [np.array([P[k] for k, _, _ in ob]).reshape(-1, 3, 4) for ob in obs])
 
 
 def sparse_pairs_ours(result, gt_views) -> tuple[np.ndarray, np.ndarray]:

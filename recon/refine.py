@@ -20,6 +20,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
+from calib.geometry import triangulate_linear
 from recon.features import Features, TwoViewGeometry
 
 logger = logging.getLogger(__name__)
@@ -80,7 +81,7 @@ def triangulate_tracks(
     observations whose reprojection error exceeds `max_error_px` (and re-triangulation).
     Returns (kept tracks, (T, 3) world points); tracks whose rays meet under less than
     `min_angle_deg` or that end with < 2 observations are dropped."""
-    P = [_world_to_cam(T) for T in cam_to_world]
+    P = np.array([_world_to_cam(T) for T in cam_to_world])
     centres = np.array([np.asarray(T)[:3, 3] for T in cam_to_world])
     kept_tracks: list[np.ndarray] = []
     kept_points: list[np.ndarray] = []
@@ -93,8 +94,8 @@ def triangulate_tracks(
         for L, group in by_len.items():
             arr = np.stack(group)  # (n, L, 2)
             n = arr.shape[0]
-            A = np.zeros((n, 2 * L, 4))
             uv = np.zeros((n, L, 2))
+            xn = np.zeros((n, L, 2))
             for o in range(L):
                 views = arr[:, o, 0]
                 kps = arr[:, o, 1]
@@ -103,13 +104,9 @@ def triangulate_tracks(
                     pts = features[v].keypoints[kps[sel]]
                     uv[sel, o] = pts
                     K = intrinsics[v]
-                    x = (pts[:, 0] - K.cx) / K.fx
-                    y = (pts[:, 1] - K.cy) / K.fy
-                    Pv = P[v]
-                    A[sel, 2 * o] = x[:, None] * Pv[2] - Pv[0]
-                    A[sel, 2 * o + 1] = y[:, None] * Pv[2] - Pv[1]
-            _, _, Vt = np.linalg.svd(A)
-            Xh = Vt[:, -1]
+                    xn[sel, o, 0] = (pts[:, 0] - K.cx) / K.fx
+                    xn[sel, o, 1] = (pts[:, 1] - K.cy) / K.fy
+            Xh = triangulate_linear(xn, P[arr[:, :, 0]])
             with np.errstate(divide="ignore", invalid="ignore"):
                 X = Xh[:, :3] / Xh[:, 3:4]
             err = np.full((n, L), np.inf)

@@ -9,6 +9,7 @@ import math
 import numpy as np
 
 from calib.bundle import BundleProblem, solve
+from calib.geometry import triangulate_linear
 from calib.multiview.initialise import camera_matrix
 from calib.multiview.options import MultiViewOptions
 from calib.multiview.prepare import Prepared
@@ -57,16 +58,12 @@ class Reconstruction:
         uv = self.uv[obs_idx]
         xn = np.column_stack([(uv[:, 0] - self.c[cams, 0]) / self.f[cams], (uv[:, 1] - self.c[cams, 1]) / self.f[cams]])
         P = np.concatenate([self.R[cams], self.t[cams][:, :, None]], axis=2)  # (k, 3, 4)
-        rows1 = xn[:, 0:1] * P[:, 2] - P[:, 0]
-        rows2 = xn[:, 1:2] * P[:, 2] - P[:, 1]
         uniq, start, cnt = np.unique(t_of, return_index=True, return_counts=True)
         added = 0
         for length in np.unique(cnt):
             grp = np.flatnonzero(cnt == length)
             idx = start[grp][:, None] + np.arange(length)[None, :]
-            A = np.concatenate([rows1[idx], rows2[idx]], axis=1)  # (T, 2L, 4)
-            _, _, Vt = np.linalg.svd(A)
-            Xh = Vt[:, -1]
+            Xh = triangulate_linear(xn[idx], P[idx])
             ok = np.abs(Xh[:, 3]) > 1e-12
             X = Xh[:, :3] / np.where(ok, Xh[:, 3], 1.0)[:, None]
             # checks: depth, reprojection, triangulation angle

@@ -1,0 +1,58 @@
+"""Multi-view geometry shared by calibration, reconstruction and the benchmarks: linear (DLT)
+triangulation of points seen by several cameras.
+
+Conventions: OpenCV camera axes (x right, y down, z forward); `world_to_cam` is the 3x4 matrix
+[R | t] with x_cam = R X_world + t; normalised image coordinates are ((u - cx) / fx, (v - cy) / fy)
+with OpenCV pixel centres at integer coordinates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def triangulate_linear(points_normalised: np.ndarray, world_to_cam: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation of T points, each observed by the same number L >= 2 of cameras.
+
+    points_normalised: (T, L, 2) normalised image coordinates of the observations.
+    world_to_cam: (T, L, 3, 4) [R | t] of the camera of each observation.
+    Returns (T, 4) homogeneous world points: the right singular vector of the smallest singular
+    value of each point's 2L x 4 system: first the rows x P_3 - P_1 of the L observations, then
+    the rows y P_3 - P_2 (the row order only moves the result at rounding level, ~1e-12 relative;
+    this one keeps the calibration's numbers as they were). Divide by the last coordinate; near
+    zero means a point at infinity.
+    """
+    xn = np.asarray(points_normalised, dtype=np.float64)
+    P = np.asarray(world_to_cam, dtype=np.float64)
+    if xn.ndim != 3 or xn.shape[2] != 2 or P.shape != xn.shape[:2] + (3, 4):
+        raise ValueError(f"triangulate_linear needs (T, L, 2) points and (T, L, 3, 4) cameras, "
+                         f"got {xn.shape} and {P.shape}")
+    n = xn.shape[0]
+    rows_x = xn[..., 0:1] * P[..., 2, :] - P[..., 0, :]
+    rows_y = xn[..., 1:2] * P[..., 2, :] - P[..., 1, :]
+    A = np.concatenate([rows_x, rows_y], axis=1)  # (T, 2L, 4)
+    if n == 0:
+        return np.zeros((0, 4))
+    _, _, Vt = np.linalg.svd(A)
+    return Vt[:, -1]
+
+
+def triangulate_observations(points_normalised: list[np.ndarray], world_to_cam: list[np.ndarray],
+                             min_w: float = 1e-12) -> np.ndarray:
+    """Linear triangulation of points with different numbers of observations.
+
+    points_normalised[k]: (L_k, 2) normalised coordinates of point k; world_to_cam[k]: (L_k, 3, 4).
+    Returns (N, 3) world points, NaN where a point has fewer than 2 observations or its
+    homogeneous coordinate is below `min_w` (at infinity). Points of equal length are solved
+    together with `triangulate_linear`.
+    """
+    out = np.full((len(points_normalised), 3), np.nan)
+    by_length: dict[int, list[int]] = {}
+    for k, x in enumerate(points_normalised):
+        if len(x) >= 2:
+            by_length.setdefault(len(x), []).append(k)
+    for idx in by_length.values():
+        Xh = triangulate_linear(np.stack([points_normalised[k] for k in idx]), np.stack([world_to_cam[k] for k in idx]))
+        ok = np.abs(Xh[:, 3]) > min_w
+        out[np.asarray(idx)[ok]] = Xh[ok, :3] / Xh[ok, 3:4]
+    return out
