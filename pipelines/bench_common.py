@@ -21,6 +21,7 @@ from pipelines._common import UserError, write_json
 
 ROWS = {
     "ours-calib": "ours (fixed K from calib)",
+    "ours-calib-fixed": "ours (K from calib held, no model selection)",
     "ours-gt": "ours (GT K)",
     "ours-nocue": "ours (optimize focal = no cue)",
     "pycolmap": "pycolmap incremental SfM",
@@ -42,16 +43,20 @@ class BenchContext:
     args: argparse.Namespace
 
 
-def select_views(n: int, count: int | None, first: int | None, seed: int) -> list[int]:
-    """`count` consecutive view indices (all when None), starting at `first` or seed mod (n - count + 1)."""
-    if count is None or count >= n:
+def select_views(n: int, count: int | None, first: int | None, seed: int, step: int = 1) -> list[int]:
+    """`count` view indices `step` apart (all when None; step 1 = consecutive), starting at `first`
+    or seed mod (n - (count - 1) * step)."""
+    if count is None or (count >= n and step == 1):
         return list(range(n))
-    if count < 1:
-        raise UserError("--views must be >= 1")
-    start = first if first is not None else seed % (n - count + 1)
-    if start + count > n:
+    if count < 1 or step < 1:
+        raise UserError("--views and --step must be >= 1")
+    span = (count - 1) * step + 1
+    if span > n:
+        raise UserError(f"--views {count} with --step {step} needs {span} views, the dataset has {n}")
+    start = first if first is not None else seed % (n - span + 1)
+    if start + span > n:
         raise UserError(f"--first {start} with --views {count} runs past the {n} views")
-    return list(range(start, start + count))
+    return list(range(start, start + span, step))
 
 
 def make_bench_scene(ds, indices: list[int], work: Path, zoom: str, zmin: float, zmax: float, seed: int,
@@ -84,16 +89,25 @@ def ours_options(row: str, work: Path, max_side: int, quiet: bool, graph: str = 
     opts = ReconOptions(mesh="none", max_side=max_side, progress=not quiet, graph=graph)
     if row == "ours-gt":
         opts.intrinsics_file = work / "gt_intrinsics.json"
+    elif row == "ours-calib-fixed":  # the same cue as ours-calib (reused when that row ran first), held fixed
+        opts.select_intrinsics = False
+        if (work / CUE_FILE).exists():
+            opts.intrinsics_file = work / CUE_FILE
     elif row == "ours-nocue":
         opts.calib_method = "prior"
         opts.optimize_focal = True
     return opts
 
 
+#: the ours-calib row's calibrate output (per image: intrinsics, source, confidence), reused by ours-calib-fixed
+CUE_FILE = "cue_intrinsics.json"
+
+
 def add_protocol_arguments(p: argparse.ArgumentParser) -> None:
     """The view-selection, zoom, seed and size options both benchmarks share."""
     p.add_argument("--views", type=int, default=None, help="number of consecutive views (default all)")
     p.add_argument("--first", type=int, default=None, help="first view (default: seed mod (n - N + 1))")
+    p.add_argument("--step", type=int, default=1, help="views this far apart (1 = consecutive, 2 = every other)")
     p.add_argument("--zoom", choices=("none", "centre", "random"), default="none")
     p.add_argument("--zmin", type=float, default=1.0)
     p.add_argument("--zmax", type=float, default=2.5)
@@ -126,7 +140,7 @@ def bench_workdir(args: argparse.Namespace, name: str, seed: int, prefix: str) -
     """A fresh work folder: under --work (kept) or a temporary one (removed afterwards)."""
     keep = getattr(args, "work", None) is not None
     if keep:
-        work = Path(args.work) / f"{name}_{args.zoom}_s{seed}"
+        work = Path(args.work) / f"{name}_{args.zoom}_v{args.views}x{getattr(args, 'step', 1)}_s{seed}"
         if work.exists():
             shutil.rmtree(work)
     else:
@@ -152,7 +166,7 @@ def bench_setting(name: str, seed: int, args: argparse.Namespace, rows: list[str
     ds = load_dataset(name)
     if require_poses and not ds.has_poses:
         raise UserError(f"dataset {name} has no ground-truth poses")
-    idx = select_views(len(ds.views), args.views, args.first, seed)
+    idx = select_views(len(ds.views), args.views, args.first, seed, getattr(args, "step", 1))
     out: list[dict[str, Any]] = []
     with bench_workdir(args, name, seed, prefix) as work:
         scene_dir, zds = make_bench_scene(ds, idx, work, args.zoom, args.zmin, args.zmax, seed, args.max_side)
@@ -194,3 +208,90 @@ def group_runs(records: list[dict[str, Any]]) -> dict[tuple[str, str], list[dict
 def write_results(args: argparse.Namespace, summary: list[dict[str, Any]], records: list[dict[str, Any]]) -> None:
     if args.json:
         write_json(args.json, {"protocol": vars(args), "summary": summary, "runs": records})
+
+
+# --------------------------------------------------------------------------------------------
+# suites: one command runs a fixed set of settings (issue 10)
+# --------------------------------------------------------------------------------------------
+#: scenes of the default suite (every one with gt intrinsics and poses in ../shared/datasets,
+#: plus the sample scene)
+SUITE_SCENES = ("herzjesu", "castle", "temple", "dino", "lego", "toy_room")
+#: (views, step): consecutive and spread subsets
+SUITE_SUBSETS = ((2, 1), (3, 1), (3, 3), (5, 1), (5, 2))
+SUITE_ZOOMS = ("centre", "random")
+SUITES: dict[str, dict[str, Any]] = {
+    "default": {"scenes": SUITE_SCENES, "subsets": SUITE_SUBSETS, "zooms": SUITE_ZOOMS, "seeds": "0,1,2,3,4",
+                "max_side": 768},
+    # CI-affordable: the sample scene (320x240) and Herz-Jesu's 3 spread views at 512 px, one seed
+    "quick": {"settings": (("toy_room", 3, 1, "centre"), ("herzjesu", 3, 3, "centre")), "seeds": "0",
+              "max_side": 512},
+}
+
+
+@dataclass(frozen=True)
+class SuiteSetting:
+    """One setting of a suite: dataset, number of views, step between them, zoom protocol."""
+
+    dataset: str
+    views: int
+    step: int
+    zoom: str
+
+    @property
+    def label(self) -> str:
+        kind = "consecutive" if self.step == 1 else f"every {self.step}"
+        return f"{self.dataset} {self.views} views {kind}, {self.zoom}"
+
+
+def suite_settings(name: str, num_views: Callable[[str], int | None] | None = None) -> list[SuiteSetting]:
+    """The settings of suite `name`. num_views(dataset) -> its view count (None = unavailable,
+    skipped); spread steps shrink to what the dataset holds, duplicates are dropped."""
+    if name not in SUITES:
+        raise UserError(f"unknown --suite {name!r}; choose from {', '.join(SUITES)}")
+    spec = SUITES[name]
+    if "settings" in spec:
+        raw = [SuiteSetting(*s) for s in spec["settings"]]
+    else:
+        raw = [SuiteSetting(d, v, s, z) for d in spec["scenes"] for z in spec["zooms"] for v, s in spec["subsets"]]
+    out: list[SuiteSetting] = []
+    for st in raw:
+        n = num_views(st.dataset) if num_views is not None else None
+        if num_views is not None and n is None:
+            continue
+        step = st.step if n is None else max(1, min(st.step, (n - 1) // max(1, st.views - 1)))
+        if n is not None and st.views > n:
+            continue
+        st = SuiteSetting(st.dataset, st.views, step, st.zoom)
+        if st not in out:
+            out.append(st)
+    return out
+
+
+def dataset_view_count(name: str) -> int | None:
+    """Number of views of a dataset, None when it is not available here."""
+    from pipelines.datasets import load_dataset
+
+    try:
+        return len(load_dataset(name).views)
+    except (FileNotFoundError, ValueError, OSError):
+        return None
+
+
+def run_suite(args: argparse.Namespace, rows: list[str], measure: Measure, logger: logging.Logger,
+              prefix: str, require_poses: bool = True) -> tuple[list[SuiteSetting], list[dict[str, Any]]]:
+    """Every setting of `args.suite` x its seeds through `run_all`; each record gets its setting's label."""
+    spec = SUITES[args.suite]
+    settings = suite_settings(args.suite, dataset_view_count)
+    records: list[dict[str, Any]] = []
+    for st in settings:
+        sub = argparse.Namespace(**vars(args))
+        sub.datasets, sub.views, sub.step, sub.zoom, sub.first = [st.dataset], st.views, st.step, st.zoom, None
+        sub.seeds = args.seeds if args.seeds_given else spec["seeds"]
+        sub.max_side = args.max_side if args.max_side_given else spec["max_side"]
+        logger.info("suite %s: %s, seeds %s, %d px", args.suite, st.label, sub.seeds, sub.max_side)
+        _, recs = run_all(sub, rows, measure, logger, prefix, require_poses)
+        for r in recs:
+            r["setting"] = st.label
+            r["max_side"] = sub.max_side
+        records += recs
+    return settings, records

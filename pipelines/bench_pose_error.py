@@ -31,8 +31,9 @@ from typing import Any
 import numpy as np
 
 from pipelines._common import cli_entry, setup_logging
-from pipelines.bench_common import (ROWS, BenchContext, add_protocol_arguments, group_runs, make_bench_scene,
-                                    ours_options, parse_rows, run_all, select_views, write_results)
+from pipelines.bench_common import (CUE_FILE, ROWS, BenchContext, add_protocol_arguments, group_runs,
+                                    make_bench_scene, ours_options, parse_rows, run_all, run_suite, select_views,
+                                    write_results)
 
 __all__ = ["ROWS", "make_bench_scene", "ours_options", "select_views", "summarise", "markdown_table", "main"]
 
@@ -43,6 +44,8 @@ INTRINSICS_ROWS = {
     "calib": ["ours-calib", "ours-nocue", "pycolmap"],
     "all": ["ours-calib", "ours-gt", "ours-nocue", "pycolmap", "pycolmap-gt"],
 }
+#: rows of `--suite`: our cue, the ceiling (true K) and the peer
+SUITE_ROWS = ["ours-calib", "ours-gt", "pycolmap"]
 
 
 def _errors(est: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -56,15 +59,39 @@ def _errors(est: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict[str, 
 
 
 def run_ours(scene_dir: Path, work: Path, row: str, max_side: int, quiet: bool, graph: str = "auto"):
-    """One run of our pipeline in-process -> ({name: c2w}, info dict)."""
+    """One run of our pipeline in-process -> ({name: c2w}, info dict). The ours-calib row writes
+    its calibrate output (the cue) to work/CUE_FILE, which ours-calib-fixed then reuses."""
+    from pipelines._common import write_json
     from pipelines.run_sparse_recon import reconstruct_dir
 
     result, _ = reconstruct_dir(scene_dir, ours_options(row, work, max_side, quiet, graph))
     est = dict(zip(result.names, result.cam_to_world))
     intr = {result.views[k].name: result.views[k].intrinsics.to_dict() for k in result.recon_idx}
     sources = {result.views[k].name: result.views[k].source for k in result.recon_idx}
+    cue = result.info.get("cue_intrinsics", {})
+    if row == "ours-calib" and cue:
+        write_json(work / CUE_FILE, {n: dict(c["intrinsics"], source=c["source"], confidence=c["confidence"])
+                                     for n, c in cue.items()})
+    sel = (result.refine.selection if result.refine is not None else None) or {}
     return est, {"intrinsics": intr, "sources": sources, "skipped": result.skipped, "timings": result.timings,
+                 "cue": cue, "selection_decisions": sel.get("decisions"),
+                 "selection_tests": [{k: t[k] for k in ("larger", "views", "df", "statistic", "chi2_threshold",
+                                                        "accepted")} for t in sel.get("tests", [])],
                  "before_refinement": dict(zip(result.names, result.info.get("aligned_cam_to_world", [])))}
+
+
+def _intrinsics_errors(found: dict[str, dict], gt: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """{name: {"e_f", "e_b"}} of intrinsics dicts against the gt Intrinsics."""
+    from calib.camera import Intrinsics
+    from calib.metrics import intrinsics_errors
+
+    out = {}
+    for n, d in found.items():
+        if n in gt and d:
+            est = Intrinsics.from_dict(d)
+            e = intrinsics_errors(est.resized_to(gt[n].width, gt[n].height), gt[n]).to_json()
+            out[n] = {"e_f": e["e_f"], "e_b": e["e_b"]}
+    return out
 
 
 def run_peer(zds, row: str, max_side: int, seed: int):
@@ -85,8 +112,14 @@ def measure_pose(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
     else:
         est, info = run_ours(ctx.scene_dir, ctx.work, row, a.max_side, a.quiet, a.graph)
     gt = {v.name: v.cam_to_world for v in ctx.zds.views}
+    gt_k = {v.name: v.intrinsics for v in ctx.zds.views}
     before = info.pop("before_refinement", None)
     rec.update(info)
+    if row.startswith("ours"):  # the cue's and the final intrinsics' errors, with the cue's confidence
+        cue = info.get("cue", {})
+        rec["cue_errors"] = _intrinsics_errors({n: c["intrinsics"] for n, c in cue.items()}, gt_k)
+        rec["cue_confidence"] = {n: c["confidence"] for n, c in cue.items()}
+        rec["final_errors"] = _intrinsics_errors(info.get("intrinsics", {}), gt_k)
     rec["registered"] = len(est)
     rec["ok"] = len(est) >= 2
     rec.update(_errors(est, gt))
@@ -133,28 +166,123 @@ def markdown_table(rows: list[dict[str, Any]], title: str = "") -> str:
     return "\n".join(lines)
 
 
+def suite_summary(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (scene, row) over every setting and seed of a suite: worst run and median run of the
+    max rel-rot and max centre error, runs with every view registered, and - for ours-calib -
+    the runs where pycolmap registered every view but ours was more than PEER_MARGIN_DEG worse."""
+    peer = {(r["setting"], r["seed"]): r for r in records if r["row"] == "pycolmap"}
+    out = []
+    for (ds, row), rs in group_runs(records).items():
+        good = [r for r in rs if "max_rel_rot_deg" in r]
+        rot = np.array([r["max_rel_rot_deg"] for r in good])
+        ctr = np.array([r["max_centre_err_pct"] for r in good])
+        item = {"dataset": ds, "row": row, "method": ROWS[row], "runs": len(rs),
+                "all_registered_runs": sum(1 for r in rs if r["registered"] == r["n_views"]),
+                "worst_rel_rot_deg": float(rot.max()) if rot.size else float("nan"),
+                "median_rel_rot_deg": float(np.median(rot)) if rot.size else float("nan"),
+                "worst_centre_pct": float(ctr.max()) if ctr.size else float("nan"),
+                "median_centre_pct": float(np.median(ctr)) if ctr.size else float("nan"),
+                "worst_setting": good[int(rot.argmax())]["setting"] + f" seed {good[int(rot.argmax())]['seed']}"
+                if rot.size else ""}
+        if row.startswith("ours-calib"):
+            worse = []
+            for r in rs:
+                p = peer.get((r["setting"], r["seed"]))
+                if p is None or p["registered"] != p["n_views"] or "max_rel_rot_deg" not in p:
+                    continue
+                if r["registered"] != r["n_views"] or r.get("max_rel_rot_deg", np.inf) > p["max_rel_rot_deg"] + \
+                        PEER_MARGIN_DEG:
+                    worse.append(f"{r['setting']} seed {r['seed']}")
+            item["worse_than_peer"] = worse
+        out.append(item)
+    return out
+
+
+#: "never worse than the self-calibrating peer" margin of issue 10 (deg)
+PEER_MARGIN_DEG = 0.2
+
+
+def suite_markdown(summary: list[dict[str, Any]], records: list[dict[str, Any]], title: str) -> str:
+    def f(x: float, nd: int = 2) -> str:
+        return "-" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
+
+    lines = [f"### {title}", "", "Per scene, over every setting and seed (worst run / median run):", "",
+             "| scene | method | runs | all views registered | max rel-rot worst (deg) | median (deg) "
+             "| max centre worst (%) | median (%) | worst run | runs worse than pycolmap + 0.2 deg |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in summary:
+        worse = r.get("worse_than_peer")
+        lines.append(f"| {r['dataset']} | {r['method']} | {r['runs']} | {r['all_registered_runs']}/{r['runs']} | "
+                     f"{f(r['worst_rel_rot_deg'], 3)} | {f(r['median_rel_rot_deg'], 3)} | {f(r['worst_centre_pct'])} | "
+                     f"{f(r['median_centre_pct'])} | {r['worst_setting']} | "
+                     f"{'-' if worse is None else (len(worse) if worse else 0)} |")
+    lines += ["", "Per setting (rows side by side; max rel-rot deg / max centre % / registered, worst seed):", ""]
+    rows = list(dict.fromkeys(r["row"] for r in records))
+    lines += ["| setting | " + " | ".join(ROWS[r] for r in rows) + " |", "|---|" + "---|" * len(rows)]
+    by: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in records:
+        by.setdefault((r["setting"], r["row"]), []).append(r)
+    for setting in dict.fromkeys(r["setting"] for r in records):
+        cells = []
+        for row in rows:
+            rs = by.get((setting, row), [])
+            good = [r for r in rs if "max_rel_rot_deg" in r]
+            if not good:
+                cells.append("no model")
+                continue
+            cells.append(f"{max(r['max_rel_rot_deg'] for r in good):.3f} / "
+                         f"{max(r['max_centre_err_pct'] for r in good):.2f} / "
+                         f"{min(r['registered'] for r in rs)}/{rs[0]['n_views']}")
+        lines.append(f"| {setting} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bench_pose_error", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("datasets", nargs="+", help="dataset names (pipelines.datasets: herzjesu, temple, toy_room, ...)")
+    p.add_argument("datasets", nargs="*", help="dataset names (pipelines.datasets: herzjesu, castle, temple, "
+                                               "toy_room, ...); none with --suite")
     p.add_argument("--intrinsics", choices=("gt", "calib", "all"), default="all",
                    help="which rows: gt (ours with GT K + pycolmap), calib (ours from calibrate, no cue, pycolmap), all")
     p.add_argument("--methods", default=None, help=f"explicit comma list of rows: {', '.join(ROWS)}")
+    p.add_argument("--suite", choices=("default", "quick"), default=None,
+                   help="run a fixed suite (pipelines.bench_common.SUITES): default = every scene x centred/random "
+                        "zoom x 2/3/5-view subsets x seeds 0-4; quick = a few minutes (CI)")
+    p.add_argument("--markdown", type=Path, default=None, help="also write the table(s) here")
     add_protocol_arguments(p)
     return p
 
 
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    import sys
+
+    from pipelines._common import UserError
+
+    argv_list = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv_list)
     setup_logging(quiet=args.quiet)
-    rows = parse_rows(args.methods.split(",") if args.methods else list(INTRINSICS_ROWS[args.intrinsics]),
-                      args.no_peer)
-    seeds, records = run_all(args, rows, measure_pose, logger, prefix="bench_pose_")
-    summary = summarise(records)
-    title = (f"Pose error, zoom {args.zoom}" + (f" [{args.zmin}, {args.zmax}]" if args.zoom != "none" else "")
-             + f", views {args.views or 'all'}, seeds {','.join(map(str, seeds))}, images <= {args.max_side} px")
-    print(markdown_table(summary, f"### {title}"))
+    args.seeds_given = any(a.startswith("--seeds") for a in argv_list)
+    args.max_side_given = any(a.startswith("--max-side") for a in argv_list)
+    default_rows = SUITE_ROWS if args.suite else list(INTRINSICS_ROWS[args.intrinsics])
+    rows = parse_rows(args.methods.split(",") if args.methods else default_rows, args.no_peer)
+    if args.suite:
+        settings, records = run_suite(args, rows, measure_pose, logger, prefix="bench_pose_")
+        summary = suite_summary(records)
+        text = suite_markdown(summary, records, f"Pose error, suite {args.suite} ({len(settings)} settings)")
+    else:
+        if not args.datasets:
+            raise UserError("give one or more datasets, or --suite default|quick")
+        seeds, records = run_all(args, rows, measure_pose, logger, prefix="bench_pose_")
+        summary = summarise(records)
+        title = (f"Pose error, zoom {args.zoom}" + (f" [{args.zmin}, {args.zmax}]" if args.zoom != "none" else "")
+                 + f", views {args.views or 'all'}" + (f" step {args.step}" if args.step != 1 else "")
+                 + f", seeds {','.join(map(str, seeds))}, images <= {args.max_side} px")
+        text = markdown_table(summary, f"### {title}")
+    print(text)
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(text + "\n")
     write_results(args, summary, records)
     return 0
 

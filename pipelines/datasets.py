@@ -97,9 +97,10 @@ def _pose(R_c2w: np.ndarray, centre: np.ndarray) -> np.ndarray:
 
 
 # --- individual datasets ---------------------------------------------------------------------
-def load_herzjesu(root: Path | None = None) -> Dataset:
-    """Strecha Herz-Jesu-P8: *.camera holds K, R (camera-to-world) and the centre C (metres)."""
-    base = _require(root or shared_datasets_root(), "strecha_herzjesu_p8")
+def _load_strecha(folder: str, name: str, root: Path | None) -> Dataset:
+    """A Strecha et al. 2008 scene: per image a *.camera file with K, R (camera-to-world) and the
+    centre C (metres), then width and height (the dataset's README.txt)."""
+    base = _require(root or shared_datasets_root(), folder)
     views = []
     for cam_file in sorted((base / "gt_dense_cameras").glob("*.camera")):
         rows = [list(map(float, line.split())) for line in cam_file.read_text().splitlines() if line.strip()]
@@ -109,7 +110,17 @@ def load_herzjesu(root: Path | None = None) -> Dataset:
         width, height = int(rows[8][0]), int(rows[8][1])
         image = base / "images" / cam_file.name[: -len(".camera")]
         views.append(View(image.name, image, Intrinsics.from_K(K, width, height), _pose(R, C)))
-    return Dataset("herzjesu", views, metric=True)
+    return Dataset(name, views, metric=True)
+
+
+def load_herzjesu(root: Path | None = None) -> Dataset:
+    """Strecha Herz-Jesu-P8 (8 views, 3072x2048)."""
+    return _load_strecha("strecha_herzjesu_p8", "herzjesu", root)
+
+
+def load_castle(root: Path | None = None) -> Dataset:
+    """Strecha castle-P19 (19 views of a courtyard, 3072x2048, one K for all views)."""
+    return _load_strecha("strecha_castle_p19", "castle", root)
 
 
 def _load_middlebury(scene: str, root: Path | None) -> Dataset:
@@ -266,6 +277,7 @@ def load_toy_room(root: Path | None = None) -> Dataset:
 
 
 LOADERS: dict[str, Callable[..., Dataset]] = {
+    "castle": load_castle,
     "herzjesu": load_herzjesu,
     "temple": load_temple,
     "dino": load_dino,

@@ -73,6 +73,7 @@ class ReconOptions:
     dmcalib_base: Path | None = None  # the Stable Diffusion 2.1 base folder DM-Calib needs
     depth_source: str | None = None  # --pointmaps depth: "dmcalib" or None (depth_dir gives files)
     dtype: str = "float32"  # learned modules on CUDA: float16 / bfloat16
+    select_intrinsics: bool = True  # free a cue the tracks reject (recon.model_selection); False = hold it
 
     def to_json(self) -> dict[str, Any]:
         """Every option; the learned modules' ones only where they are set."""
@@ -96,6 +97,7 @@ class InputView:
     source: str = ""
     confidence: float = float("nan")
     depth: np.ndarray | None = None
+    candidates: dict[str, Any] = field(default_factory=dict)  # every estimator's result (CalibrationResult)
 
 
 @dataclass
@@ -360,6 +362,7 @@ def resolve_intrinsics(views: list[InputView], given: Mapping[str, Any] | None, 
                 continue
             v.source = str(getattr(res, "source", opts.calib_method))
             v.confidence = float(getattr(res, "confidence", float("nan")))
+            v.candidates = dict(getattr(res, "candidates", None) or {})
     return [v for v in views if v.intrinsics is not None]
 
 
@@ -638,7 +641,11 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
                timings: dict[str, float]) -> Refinement:
     """Bundle adjustment over the feature tracks, initialised by the aligned poses; intrinsics
     held fixed except the views whose intrinsics are only a guess (or all focal lengths with
-    `optimize_focal`). Rescales each view's depth map (in `scene`, in place) to the refined poses."""
+    `optimize_focal`). Then model selection (`opts.select_intrinsics`, recon.model_selection):
+    the same adjustment with focal lengths / principal points freed, kept per view only where a
+    likelihood-ratio test says the tracks reject the cue; the adjustment is then run again with
+    the chosen intrinsics (observations the wrong cue had rejected come back). Rescales each
+    view's depth map (in `scene`, in place) to the refined poses."""
     from recon.refine import depth_scale_corrections, refine_poses
 
     aligned = dict(zip(recon_idx, scene.cam_to_world))
@@ -662,11 +669,15 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
     if not res.ok:
         logger.warning("pose refinement skipped: %s", res.message)
         return Refinement(res, final, feat_cams, changed)
+    refined: list[int] = []
+    if opts.select_intrinsics and not opts.optimize_focal:
+        res, refined = _select_intrinsics_stage(views, pm, res, feat_cams, recon_idx, guessed, timings)
     for k in recon_idx:
         final[k] = res.cam_to_world[k]
-    if res.intrinsics is not None:
-        for k in (recon_idx if opts.optimize_focal else guessed):
-            feat_cams[k] = res.intrinsics[k]
+    if res.intrinsics is not None or refined:
+        for k in sorted(set(recon_idx if opts.optimize_focal else guessed) | set(refined)):
+            if res.intrinsics is not None and k not in refined:
+                feat_cams[k] = res.intrinsics[k]
             changed.add(k)
             n = recon_idx.index(k)
             scene.intrinsics[n] = feat_cams[k].resized_to(scene.intrinsics[n].width, scene.intrinsics[n].height)
@@ -675,6 +686,48 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
     for n, s in enumerate(scales):
         scene.depth[n] = (scene.depth[n] * s).astype(np.float32)
     return Refinement(res, final, feat_cams, changed)
+
+
+def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[Intrinsics], recon_idx: list[int],
+                             guessed: list[int], timings: dict[str, float]):
+    """Model selection after the fixed-cue adjustment. Updates `feat_cams` (in place) for the views
+    whose cue the tests reject, re-runs the adjustment with them and returns (result, those views).
+    The result carries the selection report (`RefineResult.selection`, names instead of indices)."""
+    from recon.model_selection import cue_suspects, select_intrinsics
+    from recon.refine import refine_poses
+
+    t0 = time.perf_counter()
+    suspects = cue_suspects({k: views[k].candidates for k in recon_idx}, {k: views[k].source for k in recon_idx},
+                            {k: views[k].confidence for k in recon_idx})
+    sel = select_intrinsics(res, feat_cams, pm.features, recon_idx, guessed, suspects)
+    report = sel.to_json()
+    names = {str(k): views[k].name for k in recon_idx}
+    report["decisions"] = {names[k]: v for k, v in report["decisions"].items()}
+    report["per_view"] = {names[k]: v for k, v in report["per_view"].items()}
+    for t in report["tests"]:
+        t["views"] = [views[k].name for k in t["views"]]
+        t["per_view_statistic"] = {names[k]: v for k, v in t["per_view_statistic"].items()}
+    refined = sel.refined
+    if refined:
+        for k in refined:
+            feat_cams[k] = sel.intrinsics[k]
+        logger.info("intrinsic cue rejected by the tracks for %s: %s", ", ".join(views[k].name for k in refined),
+                    "; ".join(f"{views[k].name} focal {100 * sel.per_view[k]['focal_change']:+.1f} %, "
+                              f"principal point moved {sel.per_view[k]['principal_point_shift_px']:.1f} px"
+                              for k in refined))
+        again = refine_poses(sel.cam_to_world, feat_cams, pm.features, pm.geometries, views=recon_idx,
+                             free_intrinsics_views=guessed)
+        if again.ok:
+            if again.intrinsics is not None:  # guessed views' refined values
+                for k in guessed:
+                    feat_cams[k] = again.intrinsics[k]
+            res = again
+        else:
+            res.cam_to_world = sel.cam_to_world
+    report["seconds"] = time.perf_counter() - t0
+    res.selection = report
+    timings["select_intrinsics_s"] = report["seconds"]
+    return res, refined
 
 
 # ------------------------------------------------------------------------------------------
@@ -726,6 +779,8 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     scene_out = Scene(view_names=scene.view_names, cam_to_world=[ref.cam_to_world[k] for k in recon_idx],
                       intrinsics=scene.intrinsics, depth=scene.depth, conf=scene.conf, masks=scene.masks,
                       metric=scene.metric, skipped=dict(skipped), loss=scene.loss, info=scene.info)
+    cue = {views[k].name: {"intrinsics": views[k].intrinsics.to_dict(), "source": views[k].source,
+                           "confidence": views[k].confidence} for k in recon_idx}
     # full-resolution intrinsics (estimated values flow back where they were optimised)
     for n, k in enumerate(recon_idx):
         if opts.optimize_focal or k in ref.changed:
@@ -735,7 +790,8 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     align_images = [cv2.resize(views[k].rgb, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
                     for k, cam in zip(recon_idx, scene_out.intrinsics)]
     return Reconstruction(views, recon_idx, list(scene_out.cam_to_world), scene_out, pm, ref.result, skipped,
-                          list(pairs), timings, align_images, info={"aligned_cam_to_world": aligned})
+                          list(pairs), timings, align_images,
+                          info={"aligned_cam_to_world": aligned, "cue_intrinsics": cue})
 
 
 def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,

@@ -156,6 +156,7 @@ class RefineResult:
     message: str = ""
     intrinsics: list[Intrinsics] | None = None  # refined intrinsics (when any were freed)
     free_views: list[int] = field(default_factory=list)
+    selection: dict[str, Any] | None = None  # recon.model_selection.IntrinsicsSelection.to_json()
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -171,6 +172,7 @@ class RefineResult:
                            else "focal lengths refined, principal points fixed" if not self.free_views
                            else f"fixed, except views {sorted(self.free_views)} (guessed intrinsics: focal "
                                 "length and principal point refined)"),
+            **({"intrinsics_selection": self.selection} if self.selection is not None else {}),
         }
 
 
@@ -217,15 +219,32 @@ def _ba_camera(cam: Intrinsics, camera_id: int, free: bool):
 
 def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scale_px, max_iterations,
                    refine_focal=False, num_threads=1, refine_pp=False, free_views=frozenset()):
+    """One pycolmap bundle adjustment (the `refine_poses` flags): every view's intrinsics free
+    with `refine_focal` / `refine_pp`, else only `free_views` (focal length and principal point)."""
+    used = {int(v) for tr in tracks for v in tr[:, 0]}
+    if refine_focal or refine_pp:
+        variable, focal, pp = used, bool(refine_focal or free_views), bool(refine_pp or free_views)
+    else:
+        variable, focal, pp = {int(v) for v in free_views}, True, True
+    return _run_ba(tracks, points, features, intrinsics, cam_to_world, variable, focal, pp, loss_scale_px,
+                   max_iterations, num_threads)
+
+
+def _run_ba(tracks, points, features, intrinsics, cam_to_world, variable, refine_focal, refine_pp,
+            loss_scale_px=1.0, max_iterations=100, num_threads=1):
+    """Bundle adjustment (Ceres via pycolmap, Cauchy loss of scale `loss_scale_px`) over poses and
+    points; the cameras in `variable` also refine their focal length (`refine_focal`) and/or
+    principal point (`refine_pp`) - pycolmap applies both flags to every variable camera. The
+    others keep their intrinsics exactly. Returns (cam_to_world, points, summary, intrinsics)."""
     import pycolmap
 
     from recon.colmap import c2w_from_rigid, rigid_from_c2w
 
     rec = pycolmap.Reconstruction()
     used_views = sorted({int(v) for tr in tracks for v in tr[:, 0]})
-    freed = set(used_views) if (refine_focal or refine_pp) else set(int(v) for v in free_views)
+    variable = {int(v) for v in variable} & set(used_views) if (refine_focal or refine_pp) else set()
     for v in used_views:
-        rec.add_camera_with_trivial_rig(_ba_camera(intrinsics[v], v + 1, v in freed))
+        rec.add_camera_with_trivial_rig(_ba_camera(intrinsics[v], v + 1, v in variable))
         kp = features[v].keypoints + COLMAP_PIXEL_OFFSET
         image = pycolmap.Image(name=f"view{v}", keypoints=kp.astype(np.float64), camera_id=v + 1, image_id=v + 1)
         rec.add_image_with_trivial_frame(image, rigid_from_c2w(cam_to_world[v]))
@@ -234,8 +253,8 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
         track = pycolmap.Track([pycolmap.TrackElement(int(v) + 1, int(k)) for v, k in tr])
         point_ids.append(rec.add_point3D(np.asarray(X, np.float64), track, np.zeros(3, np.uint8)))
     opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length = bool(refine_focal or free_views)
-    opts.refine_principal_point = bool(refine_pp or free_views)
+    opts.refine_focal_length = bool(variable) and bool(refine_focal)
+    opts.refine_principal_point = bool(variable) and bool(refine_pp)
     opts.refine_extra_params = False
     opts.print_summary = False
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
@@ -246,7 +265,7 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
     config = pycolmap.BundleAdjustmentConfig()
     for v in used_views:
         config.add_image(v + 1)
-        if not (refine_focal or refine_pp or v in free_views):
+        if v not in variable:
             config.set_constant_cam_intrinsics(v + 1)
     for pid in point_ids:
         config.add_variable_point(pid)
@@ -261,9 +280,8 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
         new_c2w[v] = c2w_from_rigid(cfw() if callable(cfw) else cfw)
     new_points = np.array([rec.point3D(pid).xyz for pid in point_ids]).reshape(-1, 3)
     new_intr = list(intrinsics)
-    if refine_focal or refine_pp or free_views:
-        for v in used_views:
-            new_intr[v] = Intrinsics.from_pycolmap(rec.camera(v + 1))
+    for v in variable:
+        new_intr[v] = Intrinsics.from_pycolmap(rec.camera(v + 1))
     return new_c2w, new_points, summary, new_intr
 
 

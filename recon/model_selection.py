@@ -1,0 +1,287 @@
+"""Model selection in the final bundle adjustment: keep the intrinsic cue, or free it?
+
+The reconstruction holds each view's intrinsics (the `calibrate` cue) fixed. A wrong cue then
+bends the poses. After the fixed-intrinsics bundle adjustment (model M0) the same adjustment is
+run again from its solution, over the SAME tracks and observations, with more intrinsics free:
+
+- M1: one focal length per view (square pixels), principal points held;
+- M2: focal length and principal point per view.
+
+M0 is nested in M1 and M1 in M2 (each starts at the smaller model's optimum, so its cost can only
+drop). The larger model is kept only when the drop of the robust cost passes a likelihood-ratio
+test: (C_small - C_large) / sigma^2 > chi^2(df, 0.999), df = the number of freed parameters and
+sigma^2 the per-coordinate residual variance of the larger model (its sum of squared residuals over
+2N - p, N observations and p parameters). The cost is Ceres' Cauchy cost of the adjustment (scale
+1 px): sum log(1 + e^2) ~ sum e^2 for the inlier residuals left after the outlier rounds, so under
+the smaller model the statistic is approximately chi^2(df). sigma is bounded below by the keypoint
+localisation accuracy (SIGMA_FLOOR_PX): a test at sub-pixel residuals would call any detector bias
+significant. The principal point is tested on its
+own (M2 against the model chosen so far), and only on views whose focal length was freed: it is
+freed only where the tracks reject the cue and constrain the principal point beyond what the focal
+length alone explains.
+
+Per view or jointly: first one JOINT test (every cue view's focal length free, df = their number)
+asks whether the tracks reject the cue at all; each view's share of the joint drop (its own
+observations' cost change) is reported. Then FORWARD SELECTION frees one view at a time: each
+step fits every remaining candidate freed alone (on top of the views freed so far), takes the one
+with the largest statistic and tests it (df = 1, level Bonferroni-corrected over the remaining
+candidates); it stops at the first step whose best candidate fails. Why not keep the joint model: freeing every focal
+length together lets a common focal scale drift along the weakly constrained focal/depth direction
+(+2 % on all five views of the synthetic scene with one 15 % wrong view; poses four times worse
+than freeing that one view). The views kept anchor the scale. Independent evidence narrows the
+search where the joint test fails: views whose cue is SUSPECT (estimators that disagree, low
+multi-view confidence) are still tried one by one (df = 1 has more power for one wrong view among
+many right ones than the joint df = n). The report gives each test's statistic and threshold, and
+per view the decision, the focal-length change and the principal-point shift.
+
+Views whose intrinsics are only a guess (the field-of-view prior) are free in every model already
+(refine_poses' `free_intrinsics_views`); they enter no df.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from calib.camera import Intrinsics
+from recon.refine import RefineResult, _reprojection_errors, _run_ba
+
+logger = logging.getLogger(__name__)
+
+#: significance level of the likelihood-ratio tests (false-positive rate per scene and test)
+TEST_LEVEL = 0.999
+#: scale (px) of the Cauchy loss of the adjustments; the cost below uses the same
+LOSS_SCALE_PX = 1.0
+#: lower bound of the residual sigma the tests divide by (px, features' resolution): the keypoint
+#: localisation accuracy of SIFT on real images. Below it the residuals no longer measure image
+#: noise but the detector's own systematic offsets (shared by the observations of a track, so
+#: not independent), and every sub-pixel misfit would look significant: on a clean render
+#: (sigma 0.12 px) freeing three exact focal lengths "explained" 2.6 px^2 of 4600 observations by
+#: a common +4 % focal drift along the weak focal/depth direction.
+SIGMA_FLOOR_PX = 0.5
+
+
+@dataclass
+class ModelTest:
+    """One likelihood-ratio test: `larger` (freeing `freed` on `views`) against `smaller`.
+    Costs are sum log(1 + e^2/s^2) * s^2 over every observation (px^2); sigma2 per coordinate."""
+
+    smaller: str
+    larger: str
+    views: list[int]
+    df: int
+    cost_smaller: float
+    cost_larger: float
+    sigma2_px2: float
+    statistic: float
+    threshold: float
+    accepted: bool
+    per_view_statistic: dict[int, float] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"smaller": self.smaller, "larger": self.larger, "views": self.views, "df": self.df,
+                "cost_smaller_px2": self.cost_smaller, "cost_larger_px2": self.cost_larger,
+                "sigma2_px2": self.sigma2_px2, "statistic": self.statistic, "chi2_threshold": self.threshold,
+                "level": TEST_LEVEL, "accepted": self.accepted,
+                "per_view_statistic": {str(k): v for k, v in self.per_view_statistic.items()}}
+
+
+@dataclass
+class IntrinsicsSelection:
+    """The chosen model. intrinsics / cam_to_world / points are its solution (features' resolution);
+    decisions: {view: "kept" | "refined (focal)" | "refined (focal + principal point)" | "guess refined"};
+    per_view: {view: focal change (relative), principal-point shift (px), suspect reason, ...}."""
+
+    model: str
+    intrinsics: list[Intrinsics]
+    cam_to_world: list[np.ndarray]
+    points: np.ndarray
+    tracks: list[np.ndarray]
+    decisions: dict[int, str]
+    tests: list[ModelTest]
+    per_view: dict[int, dict[str, Any]]
+    sigma_px: float = float("nan")
+
+    @property
+    def refined(self) -> list[int]:
+        """Cue views whose intrinsics the chosen model changed."""
+        return sorted(k for k, d in self.decisions.items() if d.startswith("refined"))
+
+    def to_json(self) -> dict[str, Any]:
+        return {"model": self.model, "level": TEST_LEVEL, "residual_sigma_px": self.sigma_px,
+                "decisions": {str(k): v for k, v in self.decisions.items()},
+                "tests": [t.to_json() for t in self.tests],
+                "per_view": {str(k): v for k, v in self.per_view.items()}}
+
+
+def chi2_threshold(df: int, level: float = TEST_LEVEL) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(level, max(1, int(df))))
+
+
+def _robust_cost(errors: Sequence[np.ndarray]) -> tuple[float, np.ndarray, np.ndarray]:
+    """(total Cauchy cost, per-observation costs, per-observation squared errors), flat in track order."""
+    e = np.concatenate(errors) if len(errors) else np.zeros(0)
+    e2 = np.where(np.isfinite(e), e * e, 1e6)
+    c = LOSS_SCALE_PX ** 2 * np.log1p(e2 / LOSS_SCALE_PX ** 2)
+    return float(c.sum()), c, e2
+
+
+@dataclass
+class _Fit:
+    name: str
+    intrinsics: list[Intrinsics]
+    cam_to_world: list[np.ndarray]
+    points: np.ndarray
+    cost: float
+    obs_cost: np.ndarray
+    obs_e2: np.ndarray
+    n_params: int
+    n_extra: int  # intrinsic parameters freed
+
+
+def _fit(name, tracks, start: "_Fit | RefineResult", features, intrinsics, variable, focal, pp, n_extra_params):
+    c2w, pts, _, intr = _run_ba(tracks, start.points, features, intrinsics, start.cam_to_world, variable, focal, pp,
+                                LOSS_SCALE_PX, 100)
+    cost, oc, e2 = _robust_cost(_reprojection_errors(tracks, pts, features, intr, c2w))
+    n_params = 3 * len(tracks) + 6 * _n_views(tracks) - 7 + n_extra_params
+    return _Fit(name, intr, c2w, pts, cost, oc, e2, n_params, n_extra_params)
+
+
+def _focal_df(cam: Intrinsics) -> int:
+    """Focal parameters a freed camera gets (one with square pixels, see refine._ba_camera)."""
+    return 1 if abs(cam.fx / cam.fy - 1.0) < 1e-9 else 2
+
+
+def _n_views(tracks) -> int:
+    return len({int(v) for tr in tracks for v in tr[:, 0]})
+
+
+def _test(smaller: _Fit, larger: _Fit, views: list[int], df: int, obs_view: np.ndarray,
+          level: float = TEST_LEVEL) -> ModelTest:
+    dof = max(1, 2 * len(obs_view) - larger.n_params)
+    sigma2 = max(float(larger.obs_e2[larger.obs_e2 < 1e5].sum()) / dof, 1e-12)
+    sigma2_test = max(sigma2, SIGMA_FLOOR_PX ** 2)
+    stat = (smaller.cost - larger.cost) / sigma2_test
+    thr = chi2_threshold(df, level)
+    drop = smaller.obs_cost - larger.obs_cost
+    per_view = {int(v): float(drop[obs_view == v].sum() / sigma2_test) for v in np.unique(obs_view)}
+    return ModelTest(smaller.name, larger.name, sorted(views), int(df), smaller.cost, larger.cost, sigma2,
+                     float(stat), thr, bool(stat > thr), per_view)
+
+
+def select_intrinsics(
+    fixed: RefineResult,
+    intrinsics: Sequence[Intrinsics],
+    features: Sequence[Any],
+    views: Sequence[int],
+    guessed: Sequence[int] = (),
+    suspects: dict[int, str] | None = None,
+) -> IntrinsicsSelection:
+    """Choose between the cue held fixed and freed intrinsics by likelihood-ratio tests (module doc).
+
+    fixed: the `refine_poses` result with the cue held (its final tracks are the observations of
+    every model); intrinsics: the intrinsics it used (features' resolution); views: the
+    reconstructed view indices; guessed: views free in every model (prior guesses); suspects:
+    {view: why its cue is doubtful} from independent evidence. Every model starts at the fixed
+    solution; the returned one is the largest model whose test passed.
+    """
+    suspects = dict(suspects or {})
+    tracks = list(fixed.tracks)
+    guess = sorted(int(v) for v in guessed)
+    cue = [int(v) for v in views if int(v) not in guess and any(int(v) in tr[:, 0] for tr in tracks)]
+    obs_view = np.concatenate([tr[:, 0] for tr in tracks]) if tracks else np.zeros(0, np.int64)
+    m0 = _fit("cue fixed", tracks, fixed, features, list(intrinsics), guess, True, True, 3 * len(guess))
+    tests: list[ModelTest] = []
+    best, freed, freed_pp = m0, [], False
+    if cue:
+        # joint test: does freeing every cue view's focal length explain the tracks better?
+        df_all = sum(_focal_df(intrinsics[v]) for v in cue)
+        m_all = _fit(f"focal free (views {cue})", tracks, m0, features, m0.intrinsics, guess + cue, True, False,
+                     3 * len(guess) + df_all)
+        joint = _test(m0, m_all, cue, df_all, obs_view)
+        tests.append(joint)
+        # forward selection, one view at a time (largest share of the joint drop first): freeing
+        # all focal lengths together lets a common focal scale drift along the weakly constrained
+        # focal/depth direction, so only views whose own test passes are freed; the others anchor
+        # the scale. Bonferroni over the candidates keeps the per-scene level.
+        remaining = list(cue) if joint.accepted else [v for v in cue if v in suspects]
+        while remaining:
+            level = 1.0 - (1.0 - TEST_LEVEL) / len(remaining)
+            trials = []
+            for v in remaining:
+                df = _focal_df(intrinsics[v])
+                m1 = _fit(f"focal free (views {sorted(freed + [v])})", tracks, best, features, best.intrinsics,
+                          guess + freed + [v], True, False, best.n_extra + df)
+                trials.append((_test(best, m1, [v], df, obs_view, level), m1, v))
+            t, m1, v = max(trials, key=lambda x: x[0].statistic - x[0].threshold)
+            tests.append(t)
+            if not t.accepted:
+                break
+            best, freed = m1, sorted(freed + [v])
+            remaining.remove(v)
+    # principal point: tested on its own, against the model chosen so far, and only for views whose
+    # focal length the tracks already reject (a principal point is the weakest-constrained
+    # intrinsic; freeing it where even the focal length fits lets it absorb pose error)
+    pp_views = freed
+    if pp_views:
+        extra = best.n_extra + 2 * len(pp_views)
+        m2 = _fit(f"focal + principal point free (views {pp_views})", tracks, best, features, best.intrinsics,
+                  guess + pp_views, True, True, extra)
+        t = _test(best, m2, pp_views, 2 * len(pp_views), obs_view)
+        tests.append(t)
+        if t.accepted:
+            best, freed, freed_pp = m2, pp_views, True
+    decisions: dict[int, str] = {}
+    per_view: dict[int, dict[str, Any]] = {}
+    for v in sorted(int(k) for k in views):
+        before, after = intrinsics[v], best.intrinsics[v]
+        if v in guess:
+            decisions[v] = "guess refined"
+        elif v in freed:
+            decisions[v] = "refined (focal + principal point)" if freed_pp else "refined (focal)"
+        else:
+            decisions[v] = "kept"
+        per_view[v] = {"focal_change": float(after.fx / before.fx - 1.0),
+                       "principal_point_shift_px": float(np.hypot(after.cx - before.cx, after.cy - before.cy)),
+                       "observations": int((obs_view == v).sum())}
+        if v in suspects:
+            per_view[v]["suspect"] = suspects[v]
+    sigma = float(np.sqrt(tests[-1].sigma2_px2)) if tests else float("nan")
+    for t in tests:
+        logger.info("model selection: %s vs %s on views %s: statistic %.1f vs chi2(%d, %.3f) = %.1f -> %s",
+                    t.larger, t.smaller, t.views, t.statistic, t.df, TEST_LEVEL, t.threshold,
+                    "free" if t.accepted else "keep")
+    return IntrinsicsSelection(best.name, best.intrinsics, best.cam_to_world, best.points, tracks, decisions, tests,
+                               per_view, sigma)
+
+
+def cue_suspects(candidates: dict[int, dict[str, dict[str, Any]]], sources: dict[int, str],
+                 confidences: dict[int, float], disagreement: float = 0.05,
+                 min_confidence: float = 0.5) -> dict[int, str]:
+    """{view: reason} of views whose cue independent evidence doubts: another estimator's focal
+    length (confidence >= 0.3) differs from the chosen one by more than `disagreement`
+    (relative), or the chosen estimate's confidence is below `min_confidence`."""
+    out: dict[int, str] = {}
+    for v, cands in candidates.items():
+        reasons = []
+        chosen = (cands.get(sources.get(v, "").split("+")[0]) or {}).get("intrinsics")
+        if chosen:
+            for name, c in cands.items():
+                if name == sources.get(v, "").split("+")[0] or not c.get("intrinsics") or name == "prior":
+                    continue
+                if float(c.get("confidence", 0.0)) < 0.3:
+                    continue
+                ratio = float(c["intrinsics"]["fx"]) / float(chosen["fx"])
+                if abs(ratio - 1.0) > disagreement:
+                    reasons.append(f"{name} focal differs by {100 * (ratio - 1):+.1f} %")
+        conf = confidences.get(v, float("nan"))
+        if np.isfinite(conf) and conf < min_confidence:
+            reasons.append(f"confidence {conf:.2f} < {min_confidence}")
+        if reasons:
+            out[v] = "; ".join(reasons)
+    return out

@@ -1,0 +1,107 @@
+"""recon.model_selection: a wrong intrinsic cue is detected and freed, a right one is kept."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calib.camera import Intrinsics
+from recon.features import Features, TwoViewGeometry
+from recon.metrics import pose_error_report
+from recon.model_selection import chi2_threshold, cue_suspects, select_intrinsics
+from recon.refine import refine_poses
+from tests.recon_synthetic import look_at
+
+
+def _scene(n_views=5, n_points=500, noise_px=0.3, seed=0):
+    """Square-pixel cameras (different focal lengths, off-centre principal points) on an arc
+    observing random points; features are the noisy projections, every pair matched."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform([-2.5, -1.5, 4], [2.5, 1.5, 8], (n_points, 3))
+    cams, poses, feats = [], [], []
+    for k in range(n_views):
+        f = 300.0 + 35 * k
+        cams.append(Intrinsics(f, f, 159.5 + 5 * (k % 2), 119.5 - 4 * (k % 3), 320, 240))
+        poses.append(look_at([-1.2 + 0.6 * k, 0.15 * k, 0.25 * (k % 2)], [0, 0, 6]))
+        Pc = (X - poses[k][:3, 3]) @ poses[k][:3, :3]
+        uv = cams[k].project(Pc) + rng.normal(0, noise_px, (n_points, 2))
+        feats.append(Features(uv, np.zeros((n_points, 128), np.float32), np.ones(n_points, np.float32), (320, 240)))
+    idx = np.arange(n_points)
+    geos = {}
+    for a in range(n_views):
+        for b in range(a + 1, n_views):
+            m = np.stack([idx, idx], 1)[rng.random(n_points) < 0.85]
+            geos[(a, b)] = TwoViewGeometry(True, matches=m, num_matches=len(m), num_inliers=len(m))
+    return cams, poses, feats, geos
+
+
+def _with_focal(cam: Intrinsics, factor: float) -> Intrinsics:
+    return Intrinsics(cam.fx * factor, cam.fy * factor, cam.cx, cam.cy, cam.width, cam.height)
+
+
+def _select(cue, poses, feats, geos, suspects=None):
+    fixed = refine_poses(poses, cue, feats, geos)
+    assert fixed.ok
+    return fixed, select_intrinsics(fixed, cue, feats, list(range(len(cue))), suspects=suspects)
+
+
+def test_chi2_threshold_matches_tables():
+    assert chi2_threshold(1) == pytest.approx(10.828, abs=1e-3)
+    assert chi2_threshold(5) == pytest.approx(20.515, abs=1e-3)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_correct_intrinsics_are_kept(seed):
+    cams, poses, feats, geos = _scene(seed=seed)
+    _, sel = _select(cams, poses, feats, geos)
+    assert sel.model == "cue fixed"
+    assert set(sel.decisions.values()) == {"kept"}
+    assert all(not t.accepted for t in sel.tests)
+    assert all(t.statistic < t.threshold for t in sel.tests)
+    assert [sel.intrinsics[k].fx for k in range(5)] == [c.fx for c in cams]
+    assert sel.sigma_px == pytest.approx(0.3, rel=0.15)  # the synthetic noise per coordinate
+
+
+def test_a_15_percent_wrong_focal_is_detected_and_fixed():
+    cams, poses, feats, geos = _scene()
+    cue = list(cams)
+    cue[2] = _with_focal(cams[2], 0.85)
+    fixed, sel = _select(cue, poses, feats, geos)
+    focal_test = sel.tests[0]
+    assert focal_test.accepted and focal_test.statistic > 10 * focal_test.threshold
+    assert max(focal_test.per_view_statistic, key=focal_test.per_view_statistic.get) == 2
+    assert sel.decisions[2].startswith("refined")
+    assert [sel.decisions[k] for k in (0, 1, 3, 4)] == ["kept"] * 4  # forward selection frees view 2 only
+    assert sel.intrinsics[2].fx == pytest.approx(cams[2].fx, rel=0.01)
+    for k in (0, 1, 3, 4):  # correct views stay at the truth (noise level)
+        assert sel.intrinsics[k].fx == pytest.approx(cams[k].fx, rel=0.01)
+    before = pose_error_report(fixed.cam_to_world, poses)
+    after = pose_error_report(sel.cam_to_world, poses)
+    assert after.max_rel_rot_deg < 0.12 and after.max_rel_rot_deg < 0.3 * before.max_rel_rot_deg
+    assert sel.per_view[2]["focal_change"] == pytest.approx(1 / 0.85 - 1, abs=0.015)
+
+
+def test_suspect_views_are_tested_on_their_own():
+    cams, poses, feats, geos = _scene(seed=2)
+    cue = list(cams)
+    cue[4] = _with_focal(cams[4], 0.98)  # 2 %: below what the joint test over 5 views sees?
+    _, sel = _select(cue, poses, feats, geos, suspects={4: "vanishing focal differs by +2.0 %"})
+    joint = sel.tests[0]
+    assert joint.views == [0, 1, 2, 3, 4]
+    if not joint.accepted:  # then the suspect view alone is tested with df = 1
+        assert sel.tests[1].views == [4] and sel.tests[1].df == 1
+    assert sel.decisions[4].startswith("refined")
+    assert sel.intrinsics[4].fx == pytest.approx(cams[4].fx, rel=0.01)
+    assert sel.per_view[4]["suspect"].startswith("vanishing")
+
+
+def test_cue_suspects_from_estimator_disagreement_and_confidence():
+    cand = {0: {"multiview": {"intrinsics": {"fx": 1000.0}, "confidence": 0.8},
+                "vanishing": {"intrinsics": {"fx": 1150.0}, "confidence": 0.6},
+                "prior": {"intrinsics": {"fx": 700.0}, "confidence": 0.05}},
+            1: {"multiview": {"intrinsics": {"fx": 900.0}, "confidence": 0.9},
+                "vanishing": {"intrinsics": {"fx": 910.0}, "confidence": 0.6}},
+            2: {"multiview": {"intrinsics": {"fx": 900.0}, "confidence": 0.3}}}
+    s = cue_suspects(cand, {0: "multiview", 1: "multiview", 2: "multiview"}, {0: 0.8, 1: 0.9, 2: 0.3})
+    assert set(s) == {0, 2}
+    assert "+15.0 %" in s[0] and "confidence 0.30" in s[2]
