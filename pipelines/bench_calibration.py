@@ -40,7 +40,7 @@ logger = logging.getLogger("pipelines.bench_calibration")
 
 DATASETS = ("herzjesu", "temple", "dino", "kitti", "icl_nuim", "lego", "chessboard", "sceaux")
 #: scene sets whose views overlap: multi-view methods and the zoom protocol apply
-MULTIVIEW_SETS = ("herzjesu", "temple", "dino", "lego", "icl_nuim", "slambook", "toy_room")
+MULTIVIEW_SETS = ("herzjesu", "castle", "temple", "dino", "lego", "icl_nuim", "slambook", "toy_room")
 METHODS = ("exif", "multiview", "vanishing", "pattern", "prior", "auto", "pycolmap")
 VARIANTS = ("original", "centre", "random")
 QUICK = {"datasets": ("herzjesu", "chessboard", "sceaux"), "views": 4, "zoom_views": 4, "max_side": 1200}
@@ -198,16 +198,90 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+SUITE_METHODS = ("auto", "pycolmap")
+
+
+def suite_benchmark(suite: str, methods: list[str] | None, seeds: list[int] | None, max_side: int | None,
+                    work: Path, no_peer: bool = False) -> list[dict[str, Any]]:
+    """The `--suite` settings (pipelines.bench_common.SUITES: scene x zoom x view subset) x seeds, with
+    the `calibrate` chain ("auto", the cue the reconstruction uses) and the peer; one row per run."""
+    from pipelines.bench_common import SUITES, dataset_view_count, select_views, suite_settings
+    from pipelines.datasets import load_dataset, zoom_dataset
+
+    spec = SUITES[suite]
+    seeds = seeds if seeds is not None else [int(x) for x in spec["seeds"].split(",")]
+    side = max_side or spec["max_side"]
+    wanted = [m for m in (methods or SUITE_METHODS) if not (no_peer and m == "pycolmap")]
+    rows = []
+    for st in suite_settings(suite, dataset_view_count):
+        base = load_dataset(st.dataset)
+        for seed in seeds:
+            idx = select_views(len(base.views), st.views, None, seed, st.step)
+            ds = zoom_dataset(base, work / f"{st.dataset}-{st.zoom}-{st.views}x{st.step}-s{seed}", mode=st.zoom,
+                              seed=seed, views=idx, max_side=side)
+            paths = [Path(v.path) for v in ds.views]
+            gts = [v.intrinsics for v in ds.views]
+            for method in wanted:
+                logger.info("suite %s: %s seed %d / %s", suite, st.label, seed, method)
+                t0 = time.perf_counter()
+                try:
+                    estimates, info = run_method(method, paths, side)
+                except Exception as exc:  # noqa: BLE001 - one failing run must not stop the suite
+                    logger.warning("%s seed %d / %s failed: %s", st.label, seed, method, exc)
+                    estimates, info = [None] * len(paths), {"error": str(exc)}
+                errors = _errors(estimates, gts)
+                rows.append({"dataset": st.dataset, "setting": st.label, "variant": st.zoom, "seed": seed,
+                             "method": method, "images": [p.name for p in paths],
+                             "estimates": [None if e is None else e.to_dict() for e in estimates],
+                             "ground_truth": [g.to_dict() for g in gts], "errors": errors,
+                             "summary": _summary(errors),
+                             "seconds_per_image": (time.perf_counter() - t0) / max(1, len(paths)), "info": info})
+    return rows
+
+
+def suite_markdown(rows: list[dict[str, Any]], title: str) -> str:
+    """Per (scene, method) over every setting, seed and image: worst and median e_f / e_b."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["dataset"], r["method"]), []).append(r)
+    lines = [f"### {title}", "", "| scene | method | runs | images answered | e_f worst | e_f median | e_b worst "
+             "| e_b median | worst run | s/image |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for (ds, m), rs in groups.items():
+        errs = [(e, r) for r in rs for e in r["errors"] if e is not None]
+        n = sum(len(r["errors"]) for r in rs)
+        label = "pycolmap (peer)" if m == "pycolmap" else m
+        if not errs:
+            lines.append(f"| {ds} | {label} | {len(rs)} | 0/{n} | – | – | – | – | – | – |")
+            continue
+        ef = np.array([e["e_f"] for e, _ in errs])
+        eb = np.array([e["e_b"] for e, _ in errs])
+        worst = errs[int(ef.argmax())][1]
+        lines.append(f"| {ds} | {label} | {len(rs)} | {len(errs)}/{n} | {ef.max():.3f} | {np.median(ef):.3f} | "
+                     f"{eb.max():.3f} | {np.median(eb):.3f} | {worst['setting']} seed {worst['seed']} | "
+                     f"{np.mean([r['seconds_per_image'] for r in rs]):.1f} |")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bench_calibration", description=__doc__.split("\n")[0])
     p.add_argument("datasets", nargs="*", help=f"datasets (default: {' '.join(DATASETS)})")
+    p.add_argument("--suite", choices=("default", "quick"), default=None,
+                   help="the suite of bench_pose_error (scenes x centred/random zoom x 2/3/5-view subsets x seeds) "
+                        "with the calibrate chain (auto) and the peer; per scene worst and median")
+    p.add_argument("--seeds", default=None, help="comma list of seeds for --suite (default: the suite's)")
+    p.add_argument("--no-peer", action="store_true", help="--suite without the pycolmap rows")
+    p.add_argument("--reliability", nargs="+", type=Path, default=None, metavar="JSON",
+                   help="instead of running: the reliability plot (confidence vs e_f of every image) from "
+                        "bench_calibration / bench_pose_error JSON files; writes --png, --json, --markdown")
+    p.add_argument("--png", type=Path, default=None, help="--reliability: the figure")
     p.add_argument("--quick", action="store_true",
                    help="herzjesu, chessboard, sceaux; 4 views; 1200 px (a few minutes)")
     p.add_argument("--views", type=int, default=8, help="first N views of each scene set (original variant)")
     p.add_argument("--zoom-views", type=int, default=4, help="first N views in the zoom variants")
     p.add_argument("--variants", default="original,centre,random", help="comma list of original,centre,random")
     p.add_argument("--methods", help=f"comma list of {','.join(METHODS)} (default: all that apply)")
-    p.add_argument("--max-side", type=int, default=1600, help="working resolution of every method (long side, px)")
+    p.add_argument("--max-side", type=int, default=None,
+                   help="working resolution of every method (long side, px; default 1600, the suite's with --suite)")
     p.add_argument("--seed", type=int, default=0, help="zoom protocol seed")
     p.add_argument("--json", type=Path, help="write all results (per image) here")
     p.add_argument("--markdown", type=Path, help="also write the table here")
@@ -219,6 +293,40 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.quiet)
+    if args.reliability:
+        from pipelines.bench_reliability import reliability_report
+
+        rep = reliability_report(args.reliability, png=args.png)
+        print(rep.markdown())
+        if args.markdown:
+            args.markdown.parent.mkdir(parents=True, exist_ok=True)
+            args.markdown.write_text(rep.markdown() + "\n")
+        if args.json:
+            write_json(args.json, rep.to_json())
+        return 0
+    if args.suite:
+        from pipelines.bench_common import parse_seeds
+
+        work = Path(tempfile.mkdtemp(prefix="bench_calibration_"))
+        try:
+            t0 = time.perf_counter()
+            methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
+            rows = suite_benchmark(args.suite, methods, parse_seeds(args.seeds) if args.seeds else None,
+                                   args.max_side, work, args.no_peer)
+            elapsed = time.perf_counter() - t0
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        table = suite_markdown(rows, f"Calibration, suite {args.suite}")
+        print(table)
+        if args.markdown:
+            args.markdown.parent.mkdir(parents=True, exist_ok=True)
+            args.markdown.write_text(table + "\n")
+        if args.json:
+            write_json(args.json, {"protocol": {"suite": args.suite, "seeds": args.seeds, "max_side": args.max_side},
+                                   "seconds": elapsed, "rows": rows})
+        return 0
+    if args.max_side is None:
+        args.max_side = 1600
     datasets = list(args.datasets) or list(QUICK["datasets"] if args.quick else DATASETS)
     views, zoom_views, max_side = args.views, args.zoom_views, args.max_side
     if args.quick:

@@ -135,3 +135,45 @@ def test_target_zoomed_4_views_own_intrinsics(shared_datasets, tmp_path):
             assert r["registered"] == 4
             assert r["max_rel_rot_deg"] <= rot and r["max_centre_err_pct"] <= centre, (zoom, r["seed"])
             assert all(s == "multiview" for s in r["sources"].values())
+
+
+def test_select_views_spread():
+    assert bpe.select_views(19, 5, 0, 0, step=2) == [0, 2, 4, 6, 8]
+    assert bpe.select_views(8, 3, None, 1, step=3) == [1, 4, 7]  # seed 1 mod (8 - 7 + 1)
+    with pytest.raises(Exception, match="needs 9 views"):
+        bpe.select_views(8, 5, None, 0, step=2)
+
+
+def test_suite_definitions():
+    from pipelines.bench_common import SUITE_SCENES, suite_settings
+
+    counts = {"herzjesu": 8, "castle": 19, "temple": 16, "dino": 16, "lego": 8, "toy_room": 8}
+    default = suite_settings("default", counts.get)
+    assert {s.dataset for s in default} == set(SUITE_SCENES)
+    assert {s.zoom for s in default} == {"centre", "random"}
+    castle = {(s.views, s.step) for s in default if s.dataset == "castle"}
+    assert castle == {(2, 1), (3, 1), (3, 3), (5, 1), (5, 2)}  # consecutive and spread subsets
+    hj = {(s.views, s.step) for s in default if s.dataset == "herzjesu"}
+    assert (3, 3) in hj and (5, 1) in hj and (5, 2) not in hj  # 5 views two apart need 9 views: not repeated
+    assert all(bpe.select_views(counts[s.dataset], s.views, None, 4, s.step) for s in default)
+    quick = suite_settings("quick", counts.get)
+    assert [(s.dataset, s.views) for s in quick] == [("toy_room", 3), ("herzjesu", 3)]
+    assert suite_settings("quick", {"toy_room": 8}.get) == quick[:1]  # unavailable datasets are skipped
+    with pytest.raises(Exception, match="unknown --suite"):
+        suite_settings("huge")
+
+
+def test_suite_summary_worst_median_and_peer_check():
+    def rec(row, seed, rot, reg=3):
+        return {"dataset": "d", "setting": "d 3 views", "seed": seed, "row": row, "n_views": 3, "registered": reg,
+                "ok": True, "max_rel_rot_deg": rot, "max_centre_err_pct": rot, "seconds": 1.0}
+
+    recs = [rec("ours-calib", 0, 0.5), rec("ours-calib", 1, 2.0), rec("ours-calib", 2, 0.3),
+            rec("pycolmap", 0, 0.2), rec("pycolmap", 1, 1.0), rec("pycolmap", 2, 0.25, reg=2)]
+    s = {r["row"]: r for r in bpe.suite_summary(recs)}
+    assert s["ours-calib"]["worst_rel_rot_deg"] == 2.0 and s["ours-calib"]["median_rel_rot_deg"] == 0.5
+    # seed 0: 0.5 > 0.2 + 0.2; seed 1: 2.0 > 1.2; seed 2: pycolmap did not register every view
+    assert s["ours-calib"]["worse_than_peer"] == ["d 3 views seed 0", "d 3 views seed 1"]
+    md = bpe.suite_markdown(list(s.values()), recs, "t")
+    assert "| d | ours (fixed K from calib) | 3 | 3/3 | 2.000 | 0.500 |" in md
+    assert "| d 3 views | 2.000 / 2.00 / 3/3 | 1.000 / 1.00 / 2/3 |" in md
