@@ -31,7 +31,13 @@ length together lets a common focal scale drift along the weakly constrained foc
 than freeing that one view). The views kept anchor the scale. Independent evidence narrows the
 search where the joint test fails: views whose cue is SUSPECT (estimators that disagree, low
 multi-view confidence) are still tried one by one (df = 1 has more power for one wrong view among
-many right ones than the joint df = n). The report gives each test's statistic and threshold, and
+many right ones than the joint df = n). A cue is not ground truth but a measurement with a claimed precision (its confidence; the
+multi-view estimator's focal sigma): each one-view step therefore tests the CONSISTENCY of the two
+measurements of that focal length, the cue and the tracks with it freed - the change d against
+sqrt(cue_sigma^2 + s_tracks^2) - rather than "the cue is exact" (`_account_for_cue_sigma`). A cue
+1.4 % off that claims 1 % is kept; one 14 % off that claims 1 % is replaced. Given intrinsics
+(a file, ground truth) claim sigma 0: the plain likelihood-ratio test.
+The report gives each test's statistic and threshold, and
 per view the decision, the focal-length change and the principal-point shift.
 
 Views whose intrinsics are only a guess (the field-of-view prior) are free in every model already
@@ -80,9 +86,15 @@ class ModelTest:
     threshold: float
     accepted: bool
     per_view_statistic: dict[int, float] = field(default_factory=dict)
+    # one-view tests against a cue with a claimed sigma (_account_for_cue_sigma)
+    statistic_tracks_only: float | None = None
+    cue_sigma: float | None = None
+    focal_change: float | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return {"smaller": self.smaller, "larger": self.larger, "views": self.views, "df": self.df,
+        extra = ({"statistic_tracks_only": self.statistic_tracks_only, "cue_focal_sigma": self.cue_sigma,
+                  "focal_change": self.focal_change} if self.cue_sigma is not None else {})
+        return extra | {"smaller": self.smaller, "larger": self.larger, "views": self.views, "df": self.df,
                 "cost_smaller_px2": self.cost_smaller, "cost_larger_px2": self.cost_larger,
                 "sigma2_px2": self.sigma2_px2, "statistic": self.statistic, "chi2_threshold": self.threshold,
                 "level": TEST_LEVEL, "accepted": self.accepted,
@@ -174,6 +186,33 @@ def _test(smaller: _Fit, larger: _Fit, views: list[int], df: int, obs_view: np.n
                      float(stat), thr, bool(stat > thr), per_view)
 
 
+def _account_for_cue_sigma(t: ModelTest, focal_change: float, cue_sigma: float) -> None:
+    """Turn a one-view focal test into a consistency test of two measurements of that focal length:
+    the cue (relative sigma `cue_sigma`, as its estimator claims) and the tracks with it freed
+    (relative sigma s_t, from the likelihood-ratio statistic: stat = d^2 / s_t^2 for the change d).
+    Under "the cue is right within its claimed sigma", d ~ N(0, cue_sigma^2 + s_t^2), so the
+    statistic becomes d^2 / (cue_sigma^2 + s_t^2) = stat / (1 + stat * cue_sigma^2 / d^2)."""
+    if cue_sigma <= 0 or focal_change == 0 or t.statistic <= 0:
+        return
+    t.statistic_tracks_only = t.statistic
+    t.cue_sigma = cue_sigma
+    t.focal_change = focal_change
+    t.statistic = t.statistic / (1.0 + t.statistic * cue_sigma ** 2 / focal_change ** 2)
+    t.accepted = bool(t.statistic > t.threshold)
+
+
+def cue_focal_sigma(source: str, confidence: float) -> float:
+    """The relative focal sigma a cue's confidence claims: the multi-view estimator's mapping
+    confidence = 0.9 / sqrt(1 + (sigma / 2 %)^2) inverted (calib.multiview.result), applied to
+    every estimated source; 0 for given intrinsics (a file, ground truth) and for confidence >= 0.9."""
+    base = source.split("+")[0]
+    if base in ("file", "given") or base.startswith("given") or not np.isfinite(confidence):
+        return 0.0
+    if confidence <= 0:
+        return float("inf")
+    return float(0.02 * np.sqrt(max((0.9 / min(confidence, 0.9)) ** 2 - 1.0, 0.0)))
+
+
 def select_intrinsics(
     fixed: RefineResult,
     intrinsics: Sequence[Intrinsics],
@@ -181,13 +220,15 @@ def select_intrinsics(
     views: Sequence[int],
     guessed: Sequence[int] = (),
     suspects: dict[int, str] | None = None,
+    cue_sigma: dict[int, float] | None = None,
 ) -> IntrinsicsSelection:
     """Choose between the cue held fixed and freed intrinsics by likelihood-ratio tests (module doc).
 
     fixed: the `refine_poses` result with the cue held (its final tracks are the observations of
     every model); intrinsics: the intrinsics it used (features' resolution); views: the
     reconstructed view indices; guessed: views free in every model (prior guesses); suspects:
-    {view: why its cue is doubtful} from independent evidence. Every model starts at the fixed
+    {view: why its cue is doubtful} from independent evidence; cue_sigma: {view: the cue's own
+    relative focal sigma} (0 or absent: the cue is taken as exact). Every model starts at the fixed
     solution; the returned one is the largest model whose test passed.
     """
     suspects = dict(suspects or {})
@@ -217,7 +258,10 @@ def select_intrinsics(
                 df = _focal_df(intrinsics[v])
                 m1 = _fit(f"focal free (views {sorted(freed + [v])})", tracks, best, features, best.intrinsics,
                           guess + freed + [v], True, False, best.n_extra + df)
-                trials.append((_test(best, m1, [v], df, obs_view, level), m1, v))
+                t = _test(best, m1, [v], df, obs_view, level)
+                _account_for_cue_sigma(t, m1.intrinsics[v].fx / intrinsics[v].fx - 1.0,
+                                       float((cue_sigma or {}).get(v, 0.0)))
+                trials.append((t, m1, v))
             t, m1, v = max(trials, key=lambda x: x[0].statistic - x[0].threshold)
             tests.append(t)
             if not t.accepted:

@@ -693,13 +693,14 @@ def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[In
     """Model selection after the fixed-cue adjustment. Updates `feat_cams` (in place) for the views
     whose cue the tests reject, re-runs the adjustment with them and returns (result, those views).
     The result carries the selection report (`RefineResult.selection`, names instead of indices)."""
-    from recon.model_selection import cue_suspects, select_intrinsics
+    from recon.model_selection import cue_focal_sigma, cue_suspects, select_intrinsics
     from recon.refine import refine_poses
 
     t0 = time.perf_counter()
     suspects = cue_suspects({k: views[k].candidates for k in recon_idx}, {k: views[k].source for k in recon_idx},
                             {k: views[k].confidence for k in recon_idx})
-    sel = select_intrinsics(res, feat_cams, pm.features, recon_idx, guessed, suspects)
+    sigmas = {k: cue_focal_sigma(views[k].source, views[k].confidence) for k in recon_idx}
+    sel = select_intrinsics(res, feat_cams, pm.features, recon_idx, guessed, suspects, sigmas)
     report = sel.to_json()
     names = {str(k): views[k].name for k in recon_idx}
     report["decisions"] = {names[k]: v for k, v in report["decisions"].items()}

@@ -105,3 +105,26 @@ def test_cue_suspects_from_estimator_disagreement_and_confidence():
     s = cue_suspects(cand, {0: "multiview", 1: "multiview", 2: "multiview"}, {0: 0.8, 1: 0.9, 2: 0.3})
     assert set(s) == {0, 2}
     assert "+15.0 %" in s[0] and "confidence 0.30" in s[2]
+
+
+def test_a_cue_within_its_claimed_sigma_is_kept_and_a_far_one_is_not():
+    from recon.model_selection import cue_focal_sigma
+
+    assert cue_focal_sigma("given (ground truth)", 1.0) == 0.0
+    assert cue_focal_sigma("multiview", 0.9) == 0.0
+    assert cue_focal_sigma("multiview", 0.4) == pytest.approx(0.02 * np.sqrt((0.9 / 0.4) ** 2 - 1))
+    cams, poses, feats, geos = _scene(seed=1)
+    cue = list(cams)
+    cue[3] = _with_focal(cams[3], 0.97)  # 3 % off, the cue claims 4 %
+    fixed = refine_poses(poses, cue, feats, geos)
+    plain = select_intrinsics(fixed, cue, feats, list(range(5)))
+    assert plain.decisions[3].startswith("refined")  # the tracks alone reject an exact 3 % error
+    aware = select_intrinsics(fixed, cue, feats, list(range(5)), cue_sigma={k: 0.04 for k in range(5)})
+    assert aware.decisions[3] == "kept"
+    step = aware.tests[1]
+    assert step.cue_sigma == 0.04 and step.statistic < step.threshold < step.statistic_tracks_only
+    cue[3] = _with_focal(cams[3], 0.85)  # 15 % off, claims 1 %
+    fixed = refine_poses(poses, cue, feats, geos)
+    far = select_intrinsics(fixed, cue, feats, list(range(5)), cue_sigma={k: 0.01 for k in range(5)})
+    assert [k for k, d in far.decisions.items() if d != "kept"] == [3]
+    assert far.intrinsics[3].fx == pytest.approx(cams[3].fx, rel=0.01)
