@@ -221,6 +221,7 @@ def select_intrinsics(
     guessed: Sequence[int] = (),
     suspects: dict[int, str] | None = None,
     cue_sigma: dict[int, float] | None = None,
+    unanchored: bool = False,
 ) -> IntrinsicsSelection:
     """Choose between the cue held fixed and freed intrinsics by likelihood-ratio tests (module doc).
 
@@ -228,7 +229,9 @@ def select_intrinsics(
     every model); intrinsics: the intrinsics it used (features' resolution); views: the
     reconstructed view indices; guessed: views free in every model (prior guesses); suspects:
     {view: why its cue is doubtful} from independent evidence; cue_sigma: {view: the cue's own
-    relative focal sigma} (0 or absent: the cue is taken as exact). Every model starts at the fixed
+    relative focal sigma} (0 or absent: the cue is taken as exact); unanchored: every cue is only a
+    guess (the field-of-view prior on every view) - when the joint test rejects them and no single
+    view is to blame, all are freed together. Every model starts at the fixed
     solution; the returned one is the largest model whose test passed.
     """
     suspects = dict(suspects or {})
@@ -268,6 +271,10 @@ def select_intrinsics(
                 break
             best, freed = m1, sorted(freed + [v])
             remaining.remove(v)
+        if unanchored and joint.accepted and not freed:
+            # every cue is a guess: nothing anchors the focal scale, so the jointly freed model,
+            # which the tracks prefer, is kept (the self-calibrating setting, chosen by the data)
+            best, freed = m_all, list(cue)
     # principal point: tested on its own, against the model chosen so far, and only for views whose
     # focal length the tracks already reject (a principal point is the weakest-constrained
     # intrinsic; freeing it where even the focal length fits lets it absorb pose error)

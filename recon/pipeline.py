@@ -700,7 +700,8 @@ def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[In
     suspects = cue_suspects({k: views[k].candidates for k in recon_idx}, {k: views[k].source for k in recon_idx},
                             {k: views[k].confidence for k in recon_idx})
     sigmas = {k: cue_focal_sigma(views[k].source, views[k].confidence) for k in recon_idx}
-    sel = select_intrinsics(res, feat_cams, pm.features, recon_idx, guessed, suspects, sigmas)
+    unanchored = all(views[k].source.split("+")[0] == "prior" for k in recon_idx)
+    sel = select_intrinsics(res, feat_cams, pm.features, recon_idx, guessed, suspects, sigmas, unanchored)
     report = sel.to_json()
     names = {str(k): views[k].name for k in recon_idx}
     report["decisions"] = {names[k]: v for k, v in report["decisions"].items()}
