@@ -53,7 +53,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from calib.camera import Intrinsics
-from recon.refine import RefineResult, _reprojection_errors, _run_ba
+from recon.refine import RefineResult, _reprojection_errors, _run_ba, build_tracks, triangulate_tracks
 
 logger = logging.getLogger(__name__)
 
@@ -120,7 +120,7 @@ class IntrinsicsSelection:
     @property
     def refined(self) -> list[int]:
         """Cue views whose intrinsics the chosen model changed."""
-        return sorted(k for k, d in self.decisions.items() if d.startswith("refined"))
+        return sorted(k for k, d in self.decisions.items() if d.startswith(("refined", "replaced")))
 
     def to_json(self) -> dict[str, Any]:
         return {"model": self.model, "level": TEST_LEVEL, "residual_sigma_px": self.sigma_px,
@@ -169,14 +169,30 @@ def _focal_df(cam: Intrinsics) -> int:
     return 1 if abs(cam.fx / cam.fy - 1.0) < 1e-9 else 2
 
 
+#: observations farther than this (fraction of the long side) from the fixed solution's
+#: reprojection are left out of the models' comparison
+EVAL_MAX_ERROR = 0.05
+
+#: a cue principal point farther from the image centre than this (fraction of the half width /
+#: height, the e_b measure) is a claim tested against the centred alternative
+OFF_CENTRE = 0.05
+
+
+def _pp_offset(cam: Intrinsics) -> float:
+    """max(2 |cx - (w-1)/2| / w, 2 |cy - (h-1)/2| / h)."""
+    return max(2 * abs(cam.cx - (cam.width - 1) / 2) / cam.width, 2 * abs(cam.cy - (cam.height - 1) / 2) / cam.height)
+
+
 def _n_views(tracks) -> int:
     return len({int(v) for tr in tracks for v in tr[:, 0]})
 
 
 def _test(smaller: _Fit, larger: _Fit, views: list[int], df: int, obs_view: np.ndarray,
           level: float = TEST_LEVEL) -> ModelTest:
-    dof = max(1, 2 * len(obs_view) - larger.n_params)
-    sigma2 = max(float(larger.obs_e2[larger.obs_e2 < 1e5].sum()) / dof, 1e-12)
+    # robust per-coordinate variance: e^2 = ex^2 + ey^2 ~ sigma^2 chi^2(2), median 1.386 sigma^2
+    # (the observations include the outliers a loose threshold lets through)
+    dof_factor = 2 * len(obs_view) / max(1, 2 * len(obs_view) - larger.n_params)
+    sigma2 = max(float(np.median(larger.obs_e2)) / 1.386 * dof_factor, 1e-12)
     sigma2_test = max(sigma2, SIGMA_FLOOR_PX ** 2)
     stat = (smaller.cost - larger.cost) / sigma2_test
     thr = chi2_threshold(df, level)
@@ -222,6 +238,7 @@ def select_intrinsics(
     suspects: dict[int, str] | None = None,
     cue_sigma: dict[int, float] | None = None,
     unanchored: bool = False,
+    all_tracks: Sequence[np.ndarray] | None = None,
 ) -> IntrinsicsSelection:
     """Choose between the cue held fixed and freed intrinsics by likelihood-ratio tests (module doc).
 
@@ -235,7 +252,17 @@ def select_intrinsics(
     solution; the returned one is the largest model whose test passed.
     """
     suspects = dict(suspects or {})
-    tracks = list(fixed.tracks)
+    tracks, start_points = list(fixed.tracks), fixed.points
+    if all_tracks is not None:
+        # the observations every model is judged on: all tracks, triangulated with the fixed
+        # solution and kept up to a loose threshold (the robust cost bounds the outliers' weight);
+        # the fixed adjustment's own outlier rounds drop whole views whose cue is far off
+        side = max(max(c.width, c.height) for c in intrinsics)
+        tracks, start_points = triangulate_tracks(all_tracks, features, list(intrinsics), fixed.cam_to_world,
+                                                  max_error_px=max(8.0, EVAL_MAX_ERROR * side))
+        if len(tracks) < 10:
+            tracks, start_points = list(fixed.tracks), fixed.points
+    fixed = RefineResult(fixed.cam_to_world, start_points, tracks)
     guess = sorted(int(v) for v in guessed)
     cue = [int(v) for v in views if int(v) not in guess and any(int(v) in tr[:, 0] for tr in tracks)]
     obs_view = np.concatenate([tr[:, 0] for tr in tracks]) if tracks else np.zeros(0, np.int64)
@@ -287,12 +314,32 @@ def select_intrinsics(
         tests.append(t)
         if t.accepted:
             best, freed, freed_pp = m2, pp_views, True
+    # an off-centre principal point is a claim of the cue the tracks must support: the alternative
+    # with those principal points at the image centre (focal free, the self-calibrating peer's
+    # camera) is compared by the residuals; the cue's principal points count as 2 fitted
+    # parameters per view (the calibration estimated them from the same images)
+    centred: list[int] = []
+    off = [v for v in cue if v not in freed and _pp_offset(intrinsics[v]) > OFF_CENTRE]
+    if off:
+        start = list(best.intrinsics)
+        for v in off:
+            c = start[v]
+            start[v] = Intrinsics(c.fx, c.fy, (c.width - 1) / 2.0, (c.height - 1) / 2.0, c.width, c.height)
+        mc = _fit(f"principal points centred, focal free (views {off})", tracks, best, features, start,
+                  guess + freed + off, True, False, best.n_extra + sum(_focal_df(intrinsics[v]) for v in off))
+        t = _test(mc, best, off, 2 * len(off), obs_view)  # the cue (larger) against the centred model
+        t.smaller, t.larger = mc.name, best.name
+        tests.append(t)
+        if not t.accepted:  # the cue's principal points do not earn their place
+            best, centred = mc, off
     decisions: dict[int, str] = {}
     per_view: dict[int, dict[str, Any]] = {}
     for v in sorted(int(k) for k in views):
         before, after = intrinsics[v], best.intrinsics[v]
         if v in guess:
             decisions[v] = "guess refined"
+        elif v in centred:
+            decisions[v] = "replaced (principal point centred, focal refined)"
         elif v in freed:
             decisions[v] = "refined (focal + principal point)" if freed_pp else "refined (focal)"
         else:

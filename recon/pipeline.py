@@ -701,7 +701,10 @@ def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[In
                             {k: views[k].confidence for k in recon_idx})
     sigmas = {k: cue_focal_sigma(views[k].source, views[k].confidence) for k in recon_idx}
     unanchored = all(views[k].source.split("+")[0] == "prior" for k in recon_idx)
-    sel = select_intrinsics(res, feat_cams, pm.features, recon_idx, guessed, suspects, sigmas, unanchored)
+    from recon.refine import build_tracks
+
+    sel = select_intrinsics(res, feat_cams, pm.features, recon_idx, guessed, suspects, sigmas, unanchored,
+                            all_tracks=build_tracks(len(pm.features), pm.geometries, recon_idx))
     report = sel.to_json()
     names = {str(k): views[k].name for k in recon_idx}
     report["decisions"] = {names[k]: v for k, v in report["decisions"].items()}

@@ -39,10 +39,13 @@ def _with_focal(cam: Intrinsics, factor: float) -> Intrinsics:
     return Intrinsics(cam.fx * factor, cam.fy * factor, cam.cx, cam.cy, cam.width, cam.height)
 
 
-def _select(cue, poses, feats, geos, suspects=None):
+def _select(cue, poses, feats, geos, suspects=None, **kw):
+    from recon.refine import build_tracks
+
     fixed = refine_poses(poses, cue, feats, geos)
     assert fixed.ok
-    return fixed, select_intrinsics(fixed, cue, feats, list(range(len(cue))), suspects=suspects)
+    return fixed, select_intrinsics(fixed, cue, feats, list(range(len(cue))), suspects=suspects,
+                                    all_tracks=build_tracks(len(cue), geos), **kw)
 
 
 def test_chi2_threshold_matches_tables():
@@ -56,8 +59,10 @@ def test_correct_intrinsics_are_kept(seed):
     _, sel = _select(cams, poses, feats, geos)
     assert sel.model == "cue fixed"
     assert set(sel.decisions.values()) == {"kept"}
-    assert all(not t.accepted for t in sel.tests)
-    assert all(t.statistic < t.threshold for t in sel.tests)
+    freeing = [t for t in sel.tests if not t.smaller.startswith("principal points centred")]
+    assert freeing and all(not t.accepted and t.statistic < t.threshold for t in freeing)
+    # view 2's principal point is 8 px (6.7 %) off centre: the tracks support it against the centre
+    assert all(t.accepted for t in sel.tests if t.smaller.startswith("principal points centred"))
     assert [sel.intrinsics[k].fx for k in range(5)] == [c.fx for c in cams]
     assert sel.sigma_px == pytest.approx(0.3, rel=0.15)  # the synthetic noise per coordinate
 
@@ -128,3 +133,32 @@ def test_a_cue_within_its_claimed_sigma_is_kept_and_a_far_one_is_not():
     far = select_intrinsics(fixed, cue, feats, list(range(5)), cue_sigma={k: 0.01 for k in range(5)})
     assert [k for k, d in far.decisions.items() if d != "kept"] == [3]
     assert far.intrinsics[3].fx == pytest.approx(cams[3].fx, rel=0.01)
+
+
+def _shift_pp(cam: Intrinsics, dx: float, dy: float) -> Intrinsics:
+    return Intrinsics(cam.fx, cam.fy, cam.cx + dx, cam.cy + dy, cam.width, cam.height)
+
+
+def test_a_wrong_principal_point_is_freed_and_a_true_off_centre_one_kept():
+    cams, poses, feats, geos = _scene(seed=3)
+    cue = list(cams)
+    cue[1] = _shift_pp(_with_focal(cams[1], 0.93), 30.0, -20.0)  # the castle failure: pp far off, focal short
+    fixed, sel = _select(cue, poses, feats, geos)
+    assert sel.decisions[1].startswith(("replaced", "refined"))
+    assert abs(sel.intrinsics[1].cx - cams[1].cx) < 8 and abs(sel.intrinsics[1].cy - cams[1].cy) < 8
+    assert sel.intrinsics[1].fx == pytest.approx(cams[1].fx, rel=0.02)
+    assert pose_error_report(sel.cam_to_world, poses).max_rel_rot_deg < pose_error_report(fixed.cam_to_world,
+                                                                                          poses).max_rel_rot_deg
+    # a principal point that really is off centre (a cropped photo) and given right is kept
+    truth = list(cams)
+    truth[1] = _shift_pp(cams[1], 45.0, -30.0)
+    cams2, poses2, feats2, geos2 = _scene(seed=3)
+    rng = np.random.default_rng(5)
+    X = rng.uniform([-2.5, -1.5, 4], [2.5, 1.5, 8], (500, 3))
+    for k in range(5):
+        Pc = (X - poses2[k][:3, 3]) @ poses2[k][:3, :3]
+        feats2[k].keypoints[:] = truth[k].project(Pc) + rng.normal(0, 0.3, (500, 2))
+    _, kept = _select(truth, poses2, feats2, geos2)
+    assert kept.decisions[1] == "kept"
+    centring = [t for t in kept.tests if t.smaller.startswith("principal points centred")]
+    assert centring and centring[0].accepted  # the tracks support the off-centre principal point
