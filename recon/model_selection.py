@@ -239,17 +239,20 @@ def select_intrinsics(
     cue_sigma: dict[int, float] | None = None,
     unanchored: bool = False,
     all_tracks: Sequence[np.ndarray] | None = None,
+    exact: Sequence[int] = (),
 ) -> IntrinsicsSelection:
     """Choose between the cue held fixed and freed intrinsics by likelihood-ratio tests (module doc).
 
-    fixed: the `refine_poses` result with the cue held (its final tracks are the observations of
-    every model); intrinsics: the intrinsics it used (features' resolution); views: the
+    fixed: the `refine_poses` result with the cue held; all_tracks: every track of the verified
+    pairs (the observations every model is judged on, triangulated from the fixed solution; None:
+    the fixed result's surviving tracks); intrinsics: the intrinsics it used (features' resolution); views: the
     reconstructed view indices; guessed: views free in every model (prior guesses); suspects:
     {view: why its cue is doubtful} from independent evidence; cue_sigma: {view: the cue's own
     relative focal sigma} (0 or absent: the cue is taken as exact); unanchored: every cue is only a
     guess (the field-of-view prior on every view) - when the joint test rejects them and no single
-    view is to blame, all are freed together. Every model starts at the fixed
-    solution; the returned one is the largest model whose test passed.
+    view is to blame, all are freed together; exact: views whose intrinsics were GIVEN (a file,
+    ground truth), never tested. Every model starts at the fixed solution; the returned one is
+    the largest model whose test passed.
     """
     suspects = dict(suspects or {})
     tracks, start_points = list(fixed.tracks), fixed.points
@@ -264,7 +267,9 @@ def select_intrinsics(
             tracks, start_points = list(fixed.tracks), fixed.points
     fixed = RefineResult(fixed.cam_to_world, start_points, tracks)
     guess = sorted(int(v) for v in guessed)
-    cue = [int(v) for v in views if int(v) not in guess and any(int(v) in tr[:, 0] for tr in tracks)]
+    held = {int(v) for v in exact}
+    cue = [int(v) for v in views if int(v) not in guess and int(v) not in held
+           and any(int(v) in tr[:, 0] for tr in tracks)]
     obs_view = np.concatenate([tr[:, 0] for tr in tracks]) if tracks else np.zeros(0, np.int64)
     m0 = _fit("cue fixed", tracks, fixed, features, list(intrinsics), guess, True, True, 3 * len(guess))
     tests: list[ModelTest] = []
