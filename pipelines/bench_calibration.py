@@ -244,8 +244,8 @@ def suite_markdown(rows: list[dict[str, Any]], title: str) -> str:
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault((r["dataset"], r["method"]), []).append(r)
-    lines = [f"### {title}", "", "| scene | method | runs | images answered | e_f worst | e_f median | e_b worst "
-             "| e_b median | worst run | s/image |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [f"### {title}", "", ("| scene | method | runs | images answered | e_f worst | e_f median | e_b worst "
+                                  "| e_b median | worst run | s/image |"), "|---|---|---|---|---|---|---|---|---|---|"]
     for (ds, m), rs in groups.items():
         errs = [(e, r) for r in rs for e in r["errors"] if e is not None]
         n = sum(len(r["errors"]) for r in rs)

@@ -31,9 +31,20 @@ from typing import Any
 import numpy as np
 
 from pipelines._common import cli_entry, setup_logging
-from pipelines.bench_common import (CUE_FILE, ROWS, BenchContext, add_protocol_arguments, group_runs,
-                                    make_bench_scene, ours_options, parse_rows, run_all, run_suite, select_views,
-                                    write_results)
+from pipelines.bench_common import (
+    CUE_FILE,
+    ROWS,
+    BenchContext,
+    add_protocol_arguments,
+    group_runs,
+    make_bench_scene,
+    ours_options,
+    parse_rows,
+    run_all,
+    run_suite,
+    select_views,
+    write_results,
+)
 
 __all__ = ["ROWS", "make_bench_scene", "ours_options", "select_views", "summarise", "markdown_table", "main"]
 
@@ -207,8 +218,8 @@ def suite_markdown(summary: list[dict[str, Any]], records: list[dict[str, Any]],
         return "-" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
 
     lines = [f"### {title}", "", "Per scene, over every setting and seed (worst run / median run):", "",
-             "| scene | method | runs | all views registered | max rel-rot worst (deg) | median (deg) "
-             "| max centre worst (%) | median (%) | worst run | runs worse than pycolmap + 0.2 deg |",
+             ("| scene | method | runs | all views registered | max rel-rot worst (deg) | median (deg) "
+              "| max centre worst (%) | median (%) | worst run | runs worse than pycolmap + 0.2 deg |"),
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in summary:
         worse = r.get("worse_than_peer")

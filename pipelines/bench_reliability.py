@@ -13,9 +13,11 @@ the share with e_f <= 0.05 must be >= 95 %.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import pairwise
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -60,9 +62,9 @@ class ReliabilityReport:
             if b["n"]:
                 lines.append(f"| {b['lo']:.1f}-{min(b['hi'], 1.0):.1f} | {b['n']} | {b['e_f_median']:.3f} | "
                              f"{b['e_f_max']:.3f} | {100 * b['share_good']:.0f} % |")
-        lines += ["", f"Confidence >= {CONFIDENT}: {c['good']} of {c['n']} images have e_f <= {GOOD_EF} "
-                      f"({100 * c['share']:.1f} %; target >= 95 %: {'met' if c['met'] else 'NOT met'}); "
-                      f"worst e_f {c['worst_e_f']:.3f}. {len(self.samples)} images in all."]
+        lines += ["", (f"Confidence >= {CONFIDENT}: {c['good']} of {c['n']} images have e_f <= {GOOD_EF} "
+                       f"({100 * c['share']:.1f} %; target >= 95 %: {'met' if c['met'] else 'NOT met'}); "
+                       f"worst e_f {c['worst_e_f']:.3f}. {len(self.samples)} images in all.")]
         return "\n".join(lines)
 
 
@@ -101,7 +103,7 @@ def reliability_report(paths: Sequence[Path], png: Path | None = None) -> Reliab
     conf = np.array([s.confidence for s in samples])
     ef = np.array([s.e_f for s in samples])
     bins = []
-    for lo, hi in zip(BINS[:-1], BINS[1:]):
+    for lo, hi in pairwise(BINS):
         sel = (conf >= lo) & (conf < hi)
         bins.append({"lo": lo, "hi": hi, "n": int(sel.sum()),
                      "e_f_median": float(np.median(ef[sel])) if sel.any() else float("nan"),

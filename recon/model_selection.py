@@ -47,13 +47,19 @@ Views whose intrinsics are only a guess (the field-of-view prior) are free in ev
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from calib.camera import Intrinsics
-from recon.refine import RefineResult, _reprojection_errors, _run_ba, build_tracks, triangulate_tracks
+from recon.refine import (
+    RefineResult,
+    _reprojection_errors,
+    _run_ba,
+    triangulate_tracks,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -156,7 +162,7 @@ class _Fit:
     n_extra: int  # intrinsic parameters freed
 
 
-def _fit(name, tracks, start: "_Fit | RefineResult", features, intrinsics, variable, focal, pp, n_extra_params):
+def _fit(name, tracks, start: _Fit | RefineResult, features, intrinsics, variable, focal, pp, n_extra_params):
     c2w, pts, _, intr = _run_ba(tracks, start.points, features, intrinsics, start.cam_to_world, variable, focal, pp,
                                 LOSS_SCALE_PX, 100)
     cost, oc, e2 = _robust_cost(_reprojection_errors(tracks, pts, features, intr, c2w))

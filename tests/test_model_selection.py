@@ -152,7 +152,7 @@ def test_a_wrong_principal_point_is_freed_and_a_true_off_centre_one_kept():
     # a principal point that really is off centre (a cropped photo) and given right is kept
     truth = list(cams)
     truth[1] = _shift_pp(cams[1], 45.0, -30.0)
-    cams2, poses2, feats2, geos2 = _scene(seed=3)
+    _, poses2, feats2, geos2 = _scene(seed=3)
     rng = np.random.default_rng(5)
     X = rng.uniform([-2.5, -1.5, 4], [2.5, 1.5, 8], (500, 3))
     for k in range(5):
