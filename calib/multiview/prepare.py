@@ -110,7 +110,7 @@ def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intri
                 vanishing[k] = _calibrate_gray(grays[k], VanishingOptions(), False)
     t3 = time.perf_counter()
     prep = Prepared(n, grays, sizes, work, scale, c0, known_mask, f_known, feats, pairs, connected,
-                     unconstrained, vanishing)
+                    unconstrained, vanishing)
     prep.timings = {"features": t1 - t0, "matching": t2 - t1, "lines": t3 - t2}
     if pairs:
         prep.tracks = Tracks([len(ft) for ft in feats], pairs)

@@ -88,7 +88,7 @@ class Reconstruction:
         return added
 
     def ba_problem(self, refine_c: np.ndarray, refine_f: np.ndarray, reference: int, rng,
-                    max_points: int | None = None) -> tuple[BundleProblem, np.ndarray, np.ndarray]:
+                   max_points: int | None = None) -> tuple[BundleProblem, np.ndarray, np.ndarray]:
         max_points = self.opt.max_ba_points if max_points is None else max_points
         tr = self.tracks
         regs = np.flatnonzero(self.registered)

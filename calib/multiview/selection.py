@@ -35,7 +35,7 @@ class Hypothesis:
 
 
 def consistency_score(prep: Prepared, rec: Reconstruction, R_M: np.ndarray | None, tau: float = 2.0,
-                       lines: bool = True) -> float:
+                      lines: bool = True) -> float:
     """Truncated squared error (px²) of every track observation and (with `lines`) every line
     segment under a hypothesis' cameras - the same data for every hypothesis, so lower is better.
     Tracks are re-triangulated (DLT) from the hypothesis' registered cameras; what it cannot
@@ -87,7 +87,7 @@ def consistency_score(prep: Prepared, rec: Reconstruction, R_M: np.ndarray | Non
 
 
 def run_hypothesis(prep: Prepared, name: str, f: np.ndarray, c: np.ndarray, has_f: np.ndarray,
-                    opt: MultiViewOptions, reasons: dict[int, str]) -> tuple["Hypothesis | None", dict[int, str]]:
+                   opt: MultiViewOptions, reasons: dict[int, str]) -> tuple["Hypothesis | None", dict[int, str]]:
     """Reconstruct and refine one start -> (hypothesis or None, the reasons of unconstrained images)."""
     rng = np.random.default_rng(opt.seed)
     try:
@@ -120,7 +120,7 @@ def check_principal_points_by_points(prep: Prepared, best: "Hypothesis", hyps: l
 
     start = next(h for h in hyps if h[0] == best.name)
     alt, _ = run_hypothesis(prep, best.name + "+centre", start[1], start[2], start[3],
-                             replace(opt, estimate_principal_point=False), {})
+                            replace(opt, estimate_principal_point=False), {})
     if alt is None:
         return best
     score_est = consistency_score(prep, best.rec, None, lines=False)
