@@ -67,9 +67,12 @@ class LoadedImage:
 
 
 def rgb_to_gray(rgb: np.ndarray) -> np.ndarray:
-    """(H, W, 3) -> (H, W) with weights 0.299, 0.587, 0.114."""
-    rgb = np.asarray(rgb, dtype=np.float32)
-    return (rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114).astype(np.float32)
+    """(H, W, 3) -> (H, W) luminance with the ITU-R BT.601 weights 0.299, 0.587, 0.114, float32
+    (float64 input stays float64). The project's one grayscale conversion."""
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.float64:
+        rgb = rgb.astype(np.float32)
+    return rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114
 
 
 def working_gray(image: Any, max_side: int) -> tuple[np.ndarray, int, int]:
@@ -89,6 +92,15 @@ def working_gray(image: Any, max_side: int) -> tuple[np.ndarray, int, int]:
 def to_uint8(image: np.ndarray) -> np.ndarray:
     """Float image in [0, 1] -> uint8 (rounded, clipped)."""
     return np.clip(np.round(np.asarray(image) * 255.0), 0, 255).astype(np.uint8)
+
+
+def to_gray_uint8(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) RGB or (H, W) gray, float in [0, 1] (or uint8 gray, returned as it is) -> (H, W)
+    uint8 gray: `rgb_to_gray`, then `to_uint8`."""
+    image = np.asarray(image)
+    if image.ndim == 3:
+        image = rgb_to_gray(image)
+    return image if image.dtype == np.uint8 else to_uint8(image)
 
 
 def is_image_file(path: str | Path) -> bool:

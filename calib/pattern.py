@@ -19,6 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from calib.camera import Intrinsics
+from calib.image_io import to_gray_uint8
 
 logger = logging.getLogger(__name__)
 
@@ -80,10 +81,6 @@ class PatternResult:
         }
 
 
-def _to_uint8(gray: np.ndarray) -> np.ndarray:
-    return gray if gray.dtype == np.uint8 else np.clip(np.round(gray * 255), 0, 255).astype(np.uint8)
-
-
 def find_chessboard(gray: np.ndarray, pattern_size: tuple[int, int]) -> np.ndarray | None:
     """(N, 2) float32 sub-pixel inner-corner positions, or None when the board is not found.
 
@@ -91,7 +88,7 @@ def find_chessboard(gray: np.ndarray, pattern_size: tuple[int, int]) -> np.ndarr
     """
     import cv2
 
-    g8 = _to_uint8(gray)
+    g8 = to_gray_uint8(gray)
     found, corners = cv2.findChessboardCorners(
         g8, pattern_size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     )
@@ -112,7 +109,7 @@ def find_charuco(gray: np.ndarray, spec: CharucoSpec) -> tuple[np.ndarray, np.nd
 
     board = spec.board()
     detector = cv2.aruco.CharucoDetector(board)
-    corners, ids, _, _ = detector.detectBoard(_to_uint8(gray))
+    corners, ids, _, _ = detector.detectBoard(to_gray_uint8(gray))
     if corners is None or ids is None or len(corners) < 6:
         return None
     if board.checkCharucoCornersCollinear(ids):

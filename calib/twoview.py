@@ -1,5 +1,7 @@
-"""Two-view building blocks of multi-view self-calibration: SIFT features, matching, robust
-fundamental matrices and closed-form focal lengths from F (Bougnoux).
+"""Two-view building blocks of multi-view self-calibration: robust fundamental matrices, the
+homography test and closed-form focal lengths from F (Bougnoux), on the features and matches of
+`calib.features` (`Features`, `DescriptorIndex`, `detect_rootsift` are re-exported here, and
+`extract_features` / `match_features` keep the calibration's defaults: contrast 0.015, FLANN).
 
 Pixel coordinates are OpenCV's (pixel centres at integers) at the working resolution of each image.
 F maps image-1 points to epipolar lines of image 2: x2^T F x1 = 0.
@@ -13,21 +15,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from calib.features import DescriptorIndex, Features, detect_rootsift  # noqa: F401 (re-exported)
+from calib.features import extract_features as _extract_features
+from calib.features import match_features as _match_features
+
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class Features:
-    """Keypoints (N, 2) pixels, RootSIFT descriptors (N, 128) float32, working image size."""
-
-    keypoints: np.ndarray
-    descriptors: np.ndarray
-    width: int
-    height: int
-    scales: np.ndarray | None = None
-
-    def __len__(self) -> int:
-        return len(self.keypoints)
 
 
 @dataclass
@@ -51,77 +43,19 @@ class PairGeometry:
         return len(self.matches)
 
 
-def detect_rootsift(gray_u8: np.ndarray, max_features: int, contrast_threshold: float,
-                    mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """OpenCV SIFT on a (H, W) uint8 image -> (keypoints (N, 2) float64 OpenCV pixels, RootSIFT
-    descriptors (N, 128) float32 with unit L2 norm, keypoint sizes (N,) float64 px). `mask` (H, W)
-    bool limits detection. The one detector of the project (calibration and reconstruction)."""
-    import cv2
-
-    sift = cv2.SIFT_create(nfeatures=int(max_features), contrastThreshold=contrast_threshold)
-    cv_mask = None if mask is None else (np.asarray(mask, dtype=np.uint8) * 255)
-    kps, desc = sift.detectAndCompute(gray_u8, cv_mask)
-    if desc is None or len(kps) == 0:
-        return np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0)
-    # RootSIFT: L1-normalise, square root -> unit L2 norm
-    desc = desc.astype(np.float32)
-    desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
-    desc = np.sqrt(desc)
-    # OpenCV keypoints use pixel centres at integers already (same convention as the project)
-    pts = np.array([k.pt for k in kps], dtype=np.float64)
-    return pts, desc, np.array([k.size for k in kps], dtype=np.float64)
-
-
 def extract_features(gray: np.ndarray, max_features: int = 4000, contrast_threshold: float = 0.015) -> Features:
-    """SIFT (OpenCV) with RootSIFT descriptors on a (H, W) float [0, 1] or uint8 image."""
-    gray = np.asarray(gray)
-    if gray.dtype != np.uint8:
-        gray = np.clip(np.round(gray * 255.0), 0, 255).astype(np.uint8)
-    h, w = gray.shape[:2]
-    pts, desc, scales = detect_rootsift(gray, max_features, contrast_threshold)
-    return Features(pts, desc, w, h, scales)
-
-
-class DescriptorIndex:
-    """Approximate nearest-neighbour index (FLANN randomised kd-trees) over one image's
-    descriptors, built once and queried by every other image."""
-
-    def __init__(self, features: Features):
-        import cv2
-
-        self.n = len(features)
-        self.matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
-        if self.n >= 2:
-            self.matcher.add([features.descriptors])
-            self.matcher.train()
-
-    def knn(self, query: np.ndarray, k: int):
-        return self.matcher.knnMatch(query, k=k)
+    """`calib.features.extract_features` with the calibration's defaults, on a (H, W) float [0, 1]
+    or uint8 gray image."""
+    return _extract_features(gray, max_features, contrast_threshold=contrast_threshold)
 
 
 def match_features(
     a: Features, b: Features, ratio: float = 0.8, index_a: DescriptorIndex | None = None,
     index_b: DescriptorIndex | None = None,
 ) -> np.ndarray:
-    """Mutual nearest neighbours passing Lowe's ratio test -> (n, 2) index pairs (into a, into b)."""
-    if len(a) < 2 or len(b) < 2:
-        return np.zeros((0, 2), dtype=int)
-    index_a = index_a or DescriptorIndex(a)
-    index_b = index_b or DescriptorIndex(b)
-    ab = index_b.knn(a.descriptors, 2)
-    ba = index_a.knn(b.descriptors, 1)
-    back = np.full(len(b), -1)
-    for m in ba:
-        if m:
-            back[m[0].queryIdx] = m[0].trainIdx
-    out = []
-    for pair in ab:
-        if len(pair) < 2:
-            continue
-        m, n = pair
-        if m.distance < ratio * n.distance and back[m.trainIdx] == m.queryIdx:
-            out.append((m.queryIdx, m.trainIdx))
-    return np.asarray(out, dtype=int).reshape(-1, 2)
+    """`calib.features.match_features` with the calibration's FLANN matcher: mutual nearest
+    neighbours passing Lowe's ratio test -> (n, 2) index pairs (into a, into b)."""
+    return _match_features(a, b, ratio, method="flann", index_1=index_a, index_2=index_b)
 
 
 def estimate_fundamental(
@@ -208,7 +142,7 @@ def verify_pair(
     index_b: DescriptorIndex | None = None,
 ) -> PairGeometry | None:
     """Match, estimate F robustly and measure how planar the pair is; None if too few inliers."""
-    matches = match_features(fa, fb, ratio, index_a, index_b)
+    matches = _match_features(fa, fb, ratio, method="flann", index_1=index_a, index_2=index_b)
     if len(matches) < min_inliers:
         return None
     x1 = fa.keypoints[matches[:, 0]]

@@ -1,9 +1,8 @@
-"""Local features, matching and calibrated two-view geometry (the front end of the geometric path).
+"""Calibrated two-view geometry (the front end of the geometric path), on the project's one
+feature and matching implementation.
 
-- `extract_features`: SIFT (OpenCV) with RootSIFT descriptors, keypoints in OpenCV pixels of the
-  image that was given (pixel centre of (u, v) at (u, v)).
-- `match_features`: nearest neighbours on the descriptors with Lowe's ratio test and a mutual
-  (cross) check, computed blockwise from one matrix product.
+- `extract_features`, `match_features`, `Features`: `calib.features` (SIFT + RootSIFT; the exact
+  blockwise matcher by default, `method="flann"` for the approximate one), re-exported here.
 - `estimate_two_view`: relative pose from the essential matrix with BOTH views' fixed intrinsics
   (pycolmap LO-RANSAC on the tangent Sampson error, then non-linear refinement over the inliers),
   with checks for too few inliers, pure rotation / degenerate baseline.
@@ -21,103 +20,9 @@ from typing import Any
 import numpy as np
 
 from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
+from calib.features import Features, extract_features, match_features  # noqa: F401 (re-exported)
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class Features:
-    """SIFT keypoints and RootSIFT descriptors of one image.
-
-    keypoints: (N, 2) float64 OpenCV pixel coordinates in an image of `size` = (width, height).
-    descriptors: (N, 128) float32, L2-normalised RootSIFT.
-    scales: (N,) float32 keypoint sizes in pixels.
-    """
-
-    keypoints: np.ndarray
-    descriptors: np.ndarray
-    scales: np.ndarray
-    size: tuple[int, int]
-
-    def __len__(self) -> int:
-        return int(self.keypoints.shape[0])
-
-    def to_json(self) -> dict[str, Any]:
-        return {"num_keypoints": len(self), "size": list(self.size)}
-
-
-def _to_gray_uint8(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image)
-    if image.ndim == 3:
-        image = image[..., 0] * 0.299 + image[..., 1] * 0.587 + image[..., 2] * 0.114
-    if image.dtype != np.uint8:
-        image = np.clip(np.round(image * 255.0), 0, 255).astype(np.uint8)
-    return image
-
-
-def extract_features(image: np.ndarray, max_features: int = 8000, mask: np.ndarray | None = None) -> Features:
-    """SIFT on an RGB float [0, 1] or gray image; returns the strongest `max_features` keypoints.
-
-    `mask` (H, W) bool limits detection (e.g. to the foreground of an object on black).
-    """
-    from calib.twoview import detect_rootsift
-
-    gray = _to_gray_uint8(image)
-    h, w = gray.shape
-    pts, desc, scales = detect_rootsift(gray, max_features, 0.02, mask)
-    return Features(pts, desc, scales.astype(np.float32), (w, h))
-
-
-def match_features(
-    f1: Features, f2: Features, ratio: float = 0.8, mutual: bool = True, block: int = 2048
-) -> np.ndarray:
-    """(M, 2) int index pairs (into f1, f2) passing the ratio test (both directions when `mutual`)."""
-    d1, d2 = f1.descriptors, f2.descriptors
-    if len(d1) < 2 or len(d2) < 2:
-        return np.zeros((0, 2), dtype=np.int64)
-    n1, n2 = len(d1), len(d2)
-    best12 = np.empty(n1, np.int64)
-    ok12 = np.empty(n1, bool)
-    # running top-2 over columns for the reverse direction
-    col_best = np.full(n2, -np.inf, np.float32)
-    col_second = np.full(n2, -np.inf, np.float32)
-    col_arg = np.zeros(n2, np.int64)
-    cols = np.arange(n2)
-    for start in range(0, n1, block):
-        sim = d1[start:start + block] @ d2.T  # cosine similarity of unit vectors
-        m = sim.shape[0]
-        rows = np.arange(m)
-        # row direction: best and second best (argmax twice is much faster than argpartition)
-        r_arg = np.argmax(sim, axis=1)
-        r_best = sim[rows, r_arg].copy()
-        sim[rows, r_arg] = -np.inf
-        r_second = sim.max(axis=1)
-        sim[rows, r_arg] = r_best
-        # column direction within this block
-        c_arg = np.argmax(sim, axis=0)
-        c_best = sim[c_arg, cols].copy()
-        if m > 1:
-            sim[c_arg, cols] = -np.inf
-            c_second = sim.max(axis=0)
-        else:
-            c_second = np.full(n2, -np.inf, np.float32)
-        dist_b = np.sqrt(np.maximum(2.0 - 2.0 * r_best, 0.0))
-        dist_s = np.sqrt(np.maximum(2.0 - 2.0 * r_second, 0.0))
-        best12[start:start + m] = r_arg
-        ok12[start:start + m] = dist_b < ratio * dist_s
-        new_best = c_best > col_best
-        col_second = np.where(new_best, np.maximum(col_best, c_second), np.maximum(col_second, c_best))
-        col_arg = np.where(new_best, c_arg + start, col_arg)
-        col_best = np.where(new_best, c_best, col_best)
-    idx1 = np.nonzero(ok12)[0]
-    idx2 = best12[idx1]
-    if mutual:
-        dist_b = np.sqrt(np.maximum(2.0 - 2.0 * col_best, 0.0))
-        dist_s = np.sqrt(np.maximum(2.0 - 2.0 * col_second, 0.0))
-        ok21 = dist_b < ratio * dist_s
-        keep = (col_arg[idx2] == idx1) & ok21[idx2]
-        idx1, idx2 = idx1[keep], idx2[keep]
-    return np.stack([idx1, idx2], axis=1).astype(np.int64)
 
 
 @dataclass

@@ -38,6 +38,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from calib.camera import Intrinsics
+from calib.image_io import to_gray_uint8
 from recon.features import Features, TwoViewGeometry, estimate_two_view, extract_features, match_features
 from recon.scene import PairPrediction
 
@@ -271,11 +272,6 @@ def plan_rectification(
 # --------------------------------------------------------------------------------------------
 # dense stereo
 # --------------------------------------------------------------------------------------------
-def _gray_u8(rgb: np.ndarray) -> np.ndarray:
-    g = rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114
-    return np.clip(np.round(g * 255), 0, 255).astype(np.uint8)
-
-
 def _local_std(gray_u8: np.ndarray, k: int = 5) -> np.ndarray:
     import cv2
 
@@ -335,8 +331,8 @@ def stereo_pair(
     rect = plan_rectification(v1.intrinsics, v2.intrinsics, geo, p1, p2, opts)
     H1 = rect.homography(1, v1.intrinsics)
     H2 = rect.homography(2, v2.intrinsics)
-    g1 = _gray_u8(_warp_to_canvas(v1.image, v1.intrinsics, H1, rect.width, rect.height))
-    g2 = _gray_u8(_warp_to_canvas(v2.image, v2.intrinsics, H2, rect.width, rect.height))
+    g1 = to_gray_uint8(_warp_to_canvas(v1.image, v1.intrinsics, H1, rect.width, rect.height))
+    g2 = to_gray_uint8(_warp_to_canvas(v2.image, v2.intrinsics, H2, rect.width, rect.height))
     inside1 = _warp_to_canvas(np.ones(v1.image.shape[:2], np.float32), v1.intrinsics, H1, rect.width, rect.height) > 0.99
     inside2 = _warp_to_canvas(np.ones(v2.image.shape[:2], np.float32), v2.intrinsics, H2, rect.width, rect.height) > 0.99
     if v1.mask is not None:

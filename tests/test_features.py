@@ -1,4 +1,5 @@
-"""recon.features: SIFT matching and calibrated two-view geometry against exact synthetic cameras."""
+"""calib.features (re-exported by recon.features): SIFT, the exact and the FLANN matcher; recon.features:
+calibrated two-view geometry against exact synthetic cameras."""
 
 from __future__ import annotations
 
@@ -45,6 +46,40 @@ def test_match_features_ratio_and_mutual():
     f3 = Features(np.zeros((301, 2)), np.concatenate([noisy, noisy[:1]]), np.ones(301, np.float32), (10, 10))
     m3 = match_features(f1, f3)
     assert perm[0] not in set(m3[:, 0].tolist())
+
+
+def test_flann_and_exact_are_two_options_of_one_matcher():
+    import calib.twoview
+    from calib.features import DescriptorIndex
+
+    rng = np.random.default_rng(1)
+    d = rng.random((400, 128)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    perm = rng.permutation(400)
+    noisy = d[perm] + rng.normal(0, 0.002, d.shape).astype(np.float32)
+    noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
+    f1 = Features(np.zeros((400, 2)), d, np.ones(400, np.float32), (40, 30))
+    f2 = Features(np.zeros((400, 2)), noisy, np.ones(400, np.float32), (40, 30))
+    assert (f1.width, f1.height) == (40, 30)
+    exact = match_features(f1, f2)
+    flann = match_features(f1, f2, method="flann")
+    for m in (exact, flann):
+        assert m.dtype == np.int64 and len(m) >= 390
+        assert np.all(perm[m[:, 1]] == m[:, 0])
+    # prebuilt indices give the same answer; the calibration's facade is the FLANN option
+    idx = (DescriptorIndex(f1), DescriptorIndex(f2))
+    assert np.array_equal(match_features(f1, f2, method="flann", index_1=idx[0], index_2=idx[1]), flann)
+    assert np.array_equal(calib.twoview.match_features(f1, f2, 0.8, *idx), flann)
+    # without the mutual check a query may take a target that is already taken
+    f3 = Features(np.zeros((401, 2)), np.concatenate([d, d[:1]]), np.ones(401, np.float32), (40, 30))
+    for method in ("exact", "flann"):
+        one_way = match_features(f3, f1, ratio=1.01, mutual=False, method=method)
+        both = match_features(f3, f1, ratio=1.01, method=method)
+        pairs_one_way = set(map(tuple, one_way.tolist()))
+        assert {(0, 0), (400, 0)} <= pairs_one_way  # both copies take f1[0]
+        assert set(map(tuple, both.tolist())) <= pairs_one_way and len(set(both[:, 1].tolist())) == len(both)
+    with pytest.raises(ValueError, match="unknown matching method"):
+        match_features(f1, f2, method="brute")
 
 
 def test_keypoints_follow_the_true_geometry(two_views):

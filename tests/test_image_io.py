@@ -307,6 +307,17 @@ def test_as_rgb_float(tmp_path):
 def test_rgb_to_gray_weights():
     rgb = np.array([[[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]], np.float32)
     np.testing.assert_allclose(rgb_to_gray(rgb)[0], [0.299, 0.587, 0.114], atol=1e-7)
+    assert rgb_to_gray(rgb).dtype == np.float32 and rgb_to_gray(rgb.astype(np.float64)).dtype == np.float64
+
+
+def test_to_gray_uint8():
+    from calib.image_io import to_gray_uint8
+
+    rgb = np.array([[[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [0.2, 0.2, 0.2]]], np.float32)
+    assert to_gray_uint8(rgb).tolist() == [[76, 150, 29, 51]]  # round(255 x weight)
+    gray_u8 = np.array([[0, 7, 255]], np.uint8)
+    assert to_gray_uint8(gray_u8) is gray_u8  # uint8 gray is taken as it is
+    assert to_gray_uint8(np.array([[-0.1, 0.2, 1.3]])).tolist() == [[0, 51, 255]]  # clipped
 
 
 def test_16bit_colour_png_keeps_full_precision(tmp_path):
