@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from calib.camera import Intrinsics
+from calib.geometry import look_at
 from recon.align import global_align
 from recon.metrics import pose_error_report
 from recon.pairs import make_pairs
@@ -36,16 +37,6 @@ from recon.scene import PairPrediction
 PLANES = [((0, 0, 1), 4.0), ((0, 1, 0), 1.2), ((0, 1, 0), -1.5), ((1, 0, 0), -3.0), ((1, 0, 0), 3.0)]
 
 
-def look_at(C: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
-    z = target - C
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    c, s = np.cos(roll), np.sin(roll)
-    return np.stack([x, y, z], 1) @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
 def make_scene(n_views: int, width: int, height: int, seed: int = 0):
     """Cameras (Intrinsics, camera-to-world 4x4) and exact z-depth maps of the room."""
     rng = np.random.default_rng(seed)
@@ -53,7 +44,7 @@ def make_scene(n_views: int, width: int, height: int, seed: int = 0):
     for k in range(n_views):
         ang = np.radians(-35 + 70 * k / max(n_views - 1, 1)) + rng.normal(0, 0.03)
         C = np.array([2.0 * np.sin(ang), rng.normal(0, 0.15), -2.0 * np.cos(ang) + 0.5])
-        R = look_at(C, np.array([rng.normal(0, 0.3), rng.normal(0, 0.2), 3.0]), rng.normal(0, 0.05))
+        R = look_at(C, np.array([rng.normal(0, 0.3), rng.normal(0, 0.2), 3.0]), roll=rng.normal(0, 0.05))[:3, :3]
         f = 0.9 * width * rng.uniform(0.9, 1.1)
         cam = Intrinsics(f, f * rng.uniform(0.98, 1.02), (width - 1) / 2 + rng.normal(0, 3),
                          (height - 1) / 2 + rng.normal(0, 3), width, height)

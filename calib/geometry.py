@@ -1,5 +1,5 @@
-"""Multi-view geometry shared by calibration, reconstruction and the benchmarks: linear (DLT)
-triangulation of points seen by several cameras.
+"""Multi-view geometry shared by calibration, reconstruction, the sample data and the benchmarks:
+linear (DLT) triangulation of points seen by several cameras, and look-at camera poses.
 
 Conventions: OpenCV camera axes (x right, y down, z forward); `world_to_cam` is the 3x4 matrix
 [R | t] with x_cam = R X_world + t; normalised image coordinates are ((u - cx) / fx, (v - cy) / fy)
@@ -7,6 +7,9 @@ with OpenCV pixel centres at integer coordinates.
 """
 
 from __future__ import annotations
+
+import math
+from typing import Sequence
 
 import numpy as np
 
@@ -56,3 +59,28 @@ def triangulate_observations(points_normalised: list[np.ndarray], world_to_cam: 
         ok = np.abs(Xh[:, 3]) > min_w
         out[np.asarray(idx)[ok]] = Xh[ok, :3] / Xh[ok, 3:4]
     return out
+
+
+def look_at(centre: Sequence[float], target: Sequence[float], up: Sequence[float] = (0.0, -1.0, 0.0),
+            roll: float = 0.0) -> np.ndarray:
+    """Camera-to-world 4x4 (OpenCV camera axes) of a camera at `centre` looking at `target`.
+
+    The camera's z axis points at the target, its x axis is horizontal (perpendicular to the world
+    direction `up`; the default (0, -1, 0) suits worlds with y down, like OpenCV's camera frame), so
+    image "up" (-y) leans towards `up`; then the camera turns by `roll` radians about its optical
+    axis (R = R_look_at @ R_z(roll)). `up` must not be parallel to the viewing direction.
+    """
+    c = np.asarray(centre, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - c
+    z /= np.linalg.norm(z)
+    x = np.cross(-np.asarray(up, dtype=np.float64), z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], 1)
+    if roll:
+        cr, sr = math.cos(roll), math.sin(roll)
+        R = R @ np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = c
+    return T

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from calib.camera import Intrinsics
+from calib.geometry import look_at
 
 logger = logging.getLogger(__name__)
 
@@ -449,22 +450,6 @@ def build_room(seed: int = 0) -> ToyRoom:
     return room
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, roll_deg: float = 0.0) -> np.ndarray:
-    """Camera-to-world 4x4 (OpenCV axes) of a camera at `eye` looking at `target`, world z up."""
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z], axis=1)
-    c, s = math.cos(math.radians(roll_deg)), math.sin(math.radians(roll_deg))
-    R = R @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = eye
-    return T
-
-
 def view_name(index: int) -> str:
     return f"view_{index:02d}.png"
 
@@ -493,7 +478,7 @@ def make_cameras(seed: int = 0, width: int = DEFAULT_WIDTH, height: int = DEFAUL
         eye = CLUSTER_CENTRE + np.array([r * math.sin(az), -r * math.cos(az), 0.0])
         eye[2] = CAMERA_HEIGHT_M + 0.12 * math.sin(0.8 * i + 0.3)  # smooth: neighbours <= 0.1 m apart
         target = CLUSTER_CENTRE + rng.uniform(-0.12, 0.12, 3) * np.array([1.0, 1.0, 0.5])
-        cams.append((view_name(i), K, look_at(eye, target, rng.uniform(-3.0, 3.0))))
+        cams.append((view_name(i), K, look_at(eye, target, up=(0.0, 0.0, 1.0), roll=math.radians(rng.uniform(-3.0, 3.0)))))
     return cams
 
 

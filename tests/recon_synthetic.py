@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.camera import Intrinsics
+from calib.geometry import look_at
 
 
 def _texture(rng: np.random.Generator, size: int = 512) -> np.ndarray:
@@ -81,20 +82,6 @@ def make_planes(seed: int = 0) -> list[Plane]:
     planes.append(Plane(np.array([-0.4, 0.2, 3.6]), X, Y, 1.0, 1.4, _texture(rng, 256)))
     planes.append(Plane(np.array([0.6, 0.2, 3.6]), Z, Y, 1.0, 1.4, _texture(rng, 256)))
     return planes
-
-
-def look_at(centre, target, up=(0.0, -1.0, 0.0)) -> np.ndarray:
-    """Camera-to-world 4x4 (OpenCV axes) at `centre` looking at `target`."""
-    c = np.asarray(centre, float)
-    z = np.asarray(target, float) - c
-    z /= np.linalg.norm(z)
-    x = np.cross(-np.asarray(up, float), z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], 1)
-    T[:3, 3] = c
-    return T
 
 
 def render(planes: list[Plane], cam: Intrinsics, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

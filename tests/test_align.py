@@ -7,6 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib.camera import Intrinsics
+from calib.geometry import look_at
 from recon.align import SKIP_REASON, AlignOptions, global_align
 from recon.metrics import pose_error_report
 from recon.pairs import make_pairs
@@ -16,15 +17,6 @@ from recon.scene import PairPrediction, Scene
 PLANES = [((0, 0, 1), 4.0), ((0, 1, 0), 1.2), ((0, 1, 0), -1.5), ((1, 0, 0), -3.0), ((1, 0, 0), 3.0)]
 
 
-def look_at(C, target, roll):
-    z = target - C
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    c, s = np.cos(roll), np.sin(roll)
-    return np.stack([x, np.cross(z, x), z], 1) @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
 def make_scene(n, width=64, height=48, seed=0):
     """n cameras on an arc looking into the room; distinct intrinsics (fx != fy, pp off-centre)."""
     rng = np.random.default_rng(seed)
@@ -32,7 +24,7 @@ def make_scene(n, width=64, height=48, seed=0):
     for k in range(n):
         ang = np.radians(-35 + 70 * k / max(n - 1, 1)) + rng.normal(0, 0.03)
         C = np.array([2.0 * np.sin(ang), rng.normal(0, 0.15), -2.0 * np.cos(ang) + 0.5])
-        R = look_at(C, np.array([rng.normal(0, 0.3), rng.normal(0, 0.2), 3.0]), rng.normal(0, 0.05))
+        R = look_at(C, np.array([rng.normal(0, 0.3), rng.normal(0, 0.2), 3.0]), roll=rng.normal(0, 0.05))[:3, :3]
         f = 0.9 * width * rng.uniform(0.9, 1.1)
         cam = Intrinsics(f, f * rng.uniform(0.97, 1.03), (width - 1) / 2 + rng.normal(0, 1.5),
                          (height - 1) / 2 + rng.normal(0, 1.5), width, height)

@@ -1,4 +1,5 @@
-"""calib.geometry: linear triangulation against exact synthetic cameras and OpenCV's two-view DLT."""
+"""calib.geometry: linear triangulation against exact synthetic cameras and OpenCV's two-view DLT;
+look-at poses."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from calib.geometry import triangulate_linear, triangulate_observations
+from calib.geometry import look_at, triangulate_linear, triangulate_observations
 
 
 def _cameras(n: int, seed: int = 0) -> np.ndarray:
@@ -74,3 +75,20 @@ def test_shape_errors():
     with pytest.raises(ValueError, match=r"\(T, L, 3, 4\)"):
         triangulate_linear(np.zeros((3, 2, 2)), np.zeros((3, 3, 3, 4)))
     assert triangulate_linear(np.zeros((0, 2, 2)), np.zeros((0, 2, 3, 4))).shape == (0, 4)
+
+
+@pytest.mark.parametrize("up", [(0.0, -1.0, 0.0), (0.0, 0.0, 1.0)])
+def test_look_at_points_the_optical_axis_at_the_target(up):
+    centre, target = np.array([0.4, -0.3, 1.0]), np.array([1.5, 2.0, 0.2])
+    T = look_at(centre, target, up=up)
+    R = T[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(R), 1.0)
+    assert np.allclose(T[:3, 3], centre) and np.allclose(T[3], [0, 0, 0, 1])
+    d = (target - centre) / np.linalg.norm(target - centre)
+    assert np.allclose(R[:, 2], d, atol=1e-12)  # the camera looks at the target
+    assert abs(R[:, 0] @ np.asarray(up)) < 1e-12  # image rows are horizontal
+    assert R[:, 1] @ np.asarray(up) < 0  # image "up" (-y) leans towards the world's up
+    # roll turns the camera about its optical axis: same axis, x rotated by the roll angle
+    Tr = look_at(centre, target, up=up, roll=0.3)
+    assert np.allclose(Tr[:3, 2], R[:, 2], atol=1e-12) and np.allclose(Tr[:3, 3], centre)
+    assert np.isclose(Tr[:3, 0] @ R[:, 0], np.cos(0.3)) and np.isclose(Tr[:3, 0] @ R[:, 1], np.sin(0.3))
