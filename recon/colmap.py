@@ -20,34 +20,16 @@ from typing import Any, Sequence
 import numpy as np
 
 from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
+from recon.pycolmap_bridge import (
+    c2w_from_rigid,
+    image_cam_from_world,
+    quiet_pycolmap,
+    rigid_from_c2w,
+)
 
 logger = logging.getLogger(__name__)
 
 CAMERA_MODES = ("per_image", "single", "auto")
-
-
-def rigid_from_c2w(c2w: np.ndarray):
-    """pycolmap.Rigid3d cam_from_world from a camera-to-world 4x4."""
-    import pycolmap
-
-    T = np.linalg.inv(np.asarray(c2w, dtype=np.float64))
-    R = T[:3, :3]
-    U, _, Vt = np.linalg.svd(R)  # re-orthonormalise against rounding
-    R = U @ Vt
-    return pycolmap.Rigid3d(pycolmap.Rotation3d(R), T[:3, 3].copy())
-
-
-def c2w_from_rigid(cam_from_world) -> np.ndarray:
-    """Camera-to-world 4x4 from a pycolmap.Rigid3d cam_from_world."""
-    M = np.asarray(cam_from_world.matrix(), dtype=np.float64)
-    T = np.eye(4)
-    T[:3, :4] = M
-    return np.linalg.inv(T)
-
-
-def _cam_from_world(image):
-    cfw = image.cam_from_world
-    return cfw() if callable(cfw) else cfw
 
 
 def scene_to_reconstruction(
@@ -116,7 +98,7 @@ def _poses_of(rec) -> tuple[dict[str, np.ndarray], dict[str, Intrinsics]]:
     poses, cams = {}, {}
     for image_id in rec.reg_image_ids():
         image = rec.image(image_id)
-        poses[image.name] = c2w_from_rigid(_cam_from_world(image))
+        poses[image.name] = c2w_from_rigid(image_cam_from_world(image))
         cams[image.name] = Intrinsics.from_pycolmap(rec.camera(image.camera_id))
     return poses, cams
 
@@ -175,8 +157,6 @@ def run_pycolmap_sfm(
     Images whose names collide are linked into a temporary folder under unique names.
     """
     import pycolmap
-
-    from recon.refine import quiet_pycolmap
 
     quiet_pycolmap()
     if camera_mode not in CAMERA_MODES:

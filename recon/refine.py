@@ -22,6 +22,12 @@ import numpy as np
 from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
 from calib.geometry import triangulate_linear
 from recon.features import Features, TwoViewGeometry
+from recon.pycolmap_bridge import (
+    c2w_from_rigid,
+    image_cam_from_world,
+    quiet_pycolmap,
+    rigid_from_c2w,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -192,16 +198,6 @@ def _reprojection_errors(tracks, points, features, intrinsics, cam_to_world) -> 
     return np.split(err, np.cumsum(lens)[:-1])
 
 
-def quiet_pycolmap(level: int = 2) -> None:
-    """Silence pycolmap's glog output below `level` (2 = errors only)."""
-    try:
-        import pycolmap
-
-        pycolmap.logging.minloglevel = int(level)
-    except (ImportError, AttributeError):  # pragma: no cover - older pycolmap
-        pass
-
-
 def _ba_camera(cam: Intrinsics, camera_id: int, free: bool):
     """The pycolmap camera of one view in the bundle adjustment: PINHOLE when its intrinsics are
     held; a freed camera with square pixels (fx = fy, as every estimator here returns) becomes
@@ -219,7 +215,6 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
                    refine_focal=False, num_threads=1, refine_pp=False, free_views=frozenset()):
     import pycolmap
 
-    from recon.colmap import c2w_from_rigid, rigid_from_c2w
 
     rec = pycolmap.Reconstruction()
     used_views = sorted({int(v) for tr in tracks for v in tr[:, 0]})
@@ -257,8 +252,7 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
     new_c2w = [np.array(T, dtype=np.float64) for T in cam_to_world]
     for v in used_views:
         image = rec.image(v + 1)
-        cfw = image.cam_from_world
-        new_c2w[v] = c2w_from_rigid(cfw() if callable(cfw) else cfw)
+        new_c2w[v] = c2w_from_rigid(image_cam_from_world(image))
     new_points = np.array([rec.point3D(pid).xyz for pid in point_ids]).reshape(-1, 3)
     new_intr = list(intrinsics)
     if refine_focal or refine_pp or free_views:
