@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 SCENE ?= data_samples/toy_room
 OUT ?= out/toy_room
 
-.PHONY: setup demo test test-all clean
+.PHONY: setup demo lint test test-all clean
 
 $(BIN)/.installed: pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) (or run: make PYTHON=python3 ...)"; exit 1; }
@@ -26,7 +26,10 @@ setup: $(BIN)/.installed
 demo: setup
 	$(BIN)/run_sparse_recon $(SCENE) -o $(OUT) --overwrite
 
-test: setup
+lint: setup
+	$(BIN)/ruff check .
+
+test: setup lint
 	$(BIN)/python -m pytest -q
 
 test-all: setup

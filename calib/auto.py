@@ -131,7 +131,7 @@ def write_intrinsics_file(path: str | Path, results: Sequence[CalibrationResult]
 
 def _names_and_sizes(images: Sequence[Any]) -> tuple[list[str], list[tuple[int, int]], list[Any]]:
     """Display names, (width, height) as read (EXIF orientation applied) and loaded inputs."""
-    from calib.image_io import LoadedImage, as_rgb_float, open_image_file, exif_orientation
+    from calib.image_io import LoadedImage, as_rgb_float, exif_orientation, open_image_file
 
     names, sizes, inputs = [], [], []
     for k, image in enumerate(images):

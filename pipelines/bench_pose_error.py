@@ -31,8 +31,18 @@ from typing import Any
 import numpy as np
 
 from pipelines._common import cli_entry, setup_logging
-from pipelines.bench_common import (ROWS, BenchContext, add_protocol_arguments, group_runs, make_bench_scene,
-                                    ours_options, parse_rows, run_all, select_views, write_results)
+from pipelines.bench_common import (
+    ROWS,
+    BenchContext,
+    add_protocol_arguments,
+    group_runs,
+    make_bench_scene,
+    ours_options,
+    parse_rows,
+    run_all,
+    select_views,
+    write_results,
+)
 
 __all__ = ["ROWS", "make_bench_scene", "ours_options", "select_views", "summarise", "markdown_table", "main"]
 

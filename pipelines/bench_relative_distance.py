@@ -26,8 +26,16 @@ import numpy as np
 from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
 from calib.geometry import triangulate_observations
 from pipelines._common import UserError, cli_entry, setup_logging
-from pipelines.bench_common import ROWS, BenchContext, add_protocol_arguments, group_runs, ours_options, parse_rows, \
-    run_all, write_results
+from pipelines.bench_common import (
+    ROWS,
+    BenchContext,
+    add_protocol_arguments,
+    group_runs,
+    ours_options,
+    parse_rows,
+    run_all,
+    write_results,
+)
 
 logger = logging.getLogger("pipelines.bench_relative_distance")
 

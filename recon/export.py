@@ -105,7 +105,8 @@ def write_reconstruction(out: str | Path, result, mesh: str = "bini", seed: int 
     Returns {"num_points", "mesh" (what the mesh step did), "timings"}. `write_json(path, data)`
     writes JSON (default: an atomic writer)."""
     from recon.colmap import scene_to_reconstruction, write_colmap_model
-    from recon.io import cameras_json, write_depth, write_glb, write_json as write_json_atomic, write_ply
+    from recon.io import cameras_json, write_depth, write_glb, write_ply
+    from recon.io import write_json as write_json_atomic
     from recon.refine import fused_point_cloud
 
     out = Path(out)

@@ -4,9 +4,8 @@ recovery on synthetic data, gauge-invariant covariances, principal points pinned
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
-from calib.bundle import BundleProblem, _apply_step, _line_terms, _point_terms, solve, so3_exp
+from calib.bundle import BundleProblem, _apply_step, _line_terms, _point_terms, so3_exp, solve
 
 
 def _scene(seed=0, n_cams=4, n_pts=400, lines=True, noise=0.0):

@@ -4,7 +4,6 @@ OpenCV's published result on its sample set."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from calib.camera import Intrinsics
 from calib.pattern import CharucoSpec, calibrate_pattern
