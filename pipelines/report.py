@@ -124,7 +124,11 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
         "images": images,
         "skipped": dict(result.skipped),
         "ignored_files": list(ignored),
-        "pair_graph": {"graph": opts.graph, "generator": result.pointmaps.method, "pairs": pair_table(result)},
+        "pair_graph": {"graph": opts.graph, "generator": result.pointmaps.method,
+                       "generator_description": _generator_description(result.pointmaps.method),
+                       **({"generator_info": result.pointmaps.info} if getattr(result.pointmaps, "info", None) else {}),
+                       "pairs": pair_table(result)},
+        "calibration_methods": _calibration_descriptions(v["intrinsics_source"] for v in images.values()),
         "alignment": {
             "loss": float(scene.loss),
             "iterations": opt.get("iterations"),
@@ -147,6 +151,28 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
     if gt:
         rep["ground_truth"] = gt
     return rep
+
+
+def _generator_description(name: str) -> str:
+    from recon import generators
+
+    try:
+        return generators.get(name).description
+    except ValueError:
+        return ""
+
+
+def _calibration_descriptions(sources) -> dict[str, str]:
+    """{method: one-line description} of the calibration methods behind the given sources
+    ("multiview+refined" -> multiview)."""
+    from calib import registry
+
+    out = {}
+    for source in sources:
+        base = str(source).split("+")[0]
+        if base in registry.names():
+            out[base] = registry.get(base).description
+    return dict(sorted(out.items()))
 
 
 def _fmt(x: Any, nd: int = 3) -> str:
@@ -187,6 +213,8 @@ def report_markdown(rep: dict[str, Any]) -> str:
         lines.append(f"| {name} | {k['fx']:.2f} | {k['fy']:.2f} | {k['cx']:.2f} | {k['cy']:.2f} | "
                      f"{k['width']}x{k['height']} | {e['intrinsics_source']} | {_fmt(e['intrinsics_confidence'], 2)} | "
                      f"{100 * e['valid_depth_fraction']:.1f}% |")
+    if rep.get("calibration_methods"):
+        lines += [""] + [f"- {name}: {desc}" for name, desc in rep["calibration_methods"].items()]
     if not gt.get("poses"):
         lines += ["", "![cameras](cameras.png)"]
     if rep["skipped"]:
@@ -195,8 +223,13 @@ def report_markdown(rep: dict[str, Any]) -> str:
     if rep.get("ignored_files"):
         lines += ["", f"Ignored non-image files: {', '.join(rep['ignored_files'])}"]
     pg = rep["pair_graph"]
-    lines += ["", f"## Pair graph ({pg['graph']}, generator {pg['generator']})", "",
-              "| pair | status | matches | inliers | median tri. angle (deg) | note |", "|---|---|---|---|---|---|"]
+    lines += ["", f"## Pair graph ({pg['graph']}, generator {pg['generator']})", ""]
+    if pg.get("generator_description"):
+        lines += [f"Generator: {pg['generator_description']}"
+                  + (f"; checkpoint `{pg['generator_info']['checkpoint']}`"
+                     if isinstance(pg.get("generator_info"), dict) and pg["generator_info"].get("checkpoint") else ""),
+                  ""]
+    lines += ["| pair | status | matches | inliers | median tri. angle (deg) | note |", "|---|---|---|---|---|---|"]
     for p in pg["pairs"]:
         note = p.get("reason", p.get("generator", ""))
         lines.append(f"| {p['i']} - {p['j']} | {p['status']} | {p['matches']} | {p['inliers']} | "
