@@ -28,6 +28,7 @@ from calib import estimators
 from calib import registry as _registry
 from calib.camera import Intrinsics
 from calib.prior import PRIOR_CONFIDENCE, PRIOR_HFOV_LONG_SIDE_DEG, prior_intrinsics
+from calib.registry import CalibrationError
 
 logger = logging.getLogger(__name__)
 
@@ -82,10 +83,6 @@ class CalibrationResult:
             "candidates": self.candidates,
             "notes": list(self.notes),
         }
-
-
-class CalibrationError(ValueError):
-    """A calibration method cannot run with the given input or options."""
 
 
 def read_intrinsics_file(path: str | Path) -> dict[str, Intrinsics]:

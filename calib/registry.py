@@ -20,6 +20,10 @@ from typing import Any, Callable
 from calib.camera import Intrinsics
 
 
+class CalibrationError(ValueError):
+    """A calibration method cannot run with the given input or options (also `calib.auto.CalibrationError`)."""
+
+
 @dataclass
 class Estimate:
     """One method's answer for one image: intrinsics in the image's own pixel frame (OpenCV
@@ -64,8 +68,6 @@ class CalibrationMethod:
     def load(self) -> Callable[[CalibrationRequest], list[Estimate | None]]:
         """The estimator function; a method whose module is missing (an optional part not
         installed) raises CalibrationError saying so."""
-        from calib.auto import CalibrationError
-
         module, _, func = self.target.partition(":")
         try:
             return getattr(importlib.import_module(module), func)
