@@ -240,11 +240,20 @@ def calibrate(
             if est is not None:
                 record(k, "exif", est)
 
+    # the learned estimate: taken at once for a single image (or method "dmcalib"); with several
+    # images it also starts the multi-view bundle adjustment, and the more confident of the two wins
+    learned: dict[int, Any] = {}
     if method == "dmcalib" or (method == "auto" and _weights_configured(options, "dmcalib")):
         open_ = [k for k in range(n) if chosen[k] is None]
         if open_:
+            defer = method == "auto" and n >= 2
             for k, est in enumerate(registry.get("dmcalib").estimate(request())):
-                if est is not None and k in open_:
+                if est is None or k not in open_:
+                    continue
+                if defer and est.intrinsics is not None:
+                    candidates[k]["dmcalib"] = _candidate(est.intrinsics, est.confidence, est.note)
+                    learned[k] = est
+                else:
                     record(k, "dmcalib", est, note_failure=True)
 
     if method == "pattern":
@@ -268,7 +277,8 @@ def calibrate(
         if open_ and n >= 2:
             anchors = {k: chosen[k][0] for k in range(n) if chosen[k] is not None}
             mv_request = request(anchors)
-            mv_estimates = estimators.multiview_estimates(mv_request, estimators.multiview_calibration(mv_request))
+            mv_estimates = estimators.multiview_estimates(
+                mv_request, estimators.multiview_calibration(mv_request, initial={k: e.intrinsics for k, e in learned.items()}))
             for k in open_:
                 est = mv_estimates[k]
                 if est.intrinsics is not None:
@@ -290,7 +300,11 @@ def calibrate(
                                     f"{100 * (max(ratio, 1 / ratio) - 1):.1f} %); confidence raised to {conf:.2f}"
                                 )
                     candidates[k]["multiview"] = _candidate(est.intrinsics, conf, est.note)
-                    if conf >= MIN_MULTIVIEW_CONFIDENCE or method == "multiview":
+                    if k in learned and learned[k].confidence >= conf:
+                        notes[k].append(f"dmcalib (confidence {learned[k].confidence:.2f}) preferred to multiview "
+                                        f"(confidence {conf:.2f})")
+                        take(k, learned[k].intrinsics, "dmcalib", learned[k].confidence)
+                    elif conf >= MIN_MULTIVIEW_CONFIDENCE or method == "multiview" or k in learned:
                         take(k, est.intrinsics, "multiview", conf)
                     else:
                         notes[k].append(f"multiview: confidence {conf:.2f} too low (focal poorly constrained)")
@@ -303,6 +317,9 @@ def calibrate(
             notes[0].append(msg)
             if method == "multiview":
                 logger.warning("multi-view calibration needs at least two overlapping images; got one")
+
+    for k, est in learned.items():  # multi-view gave nothing for these images
+        take(k, est.intrinsics, "dmcalib", est.confidence)
 
     if method in ("auto", "vanishing"):
         for k in range(n):

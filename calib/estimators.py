@@ -80,14 +80,16 @@ def estimate_pattern(req: CalibrationRequest) -> list[Estimate | None]:
     return out
 
 
-def multiview_calibration(req: CalibrationRequest) -> Any | None:
+def multiview_calibration(req: CalibrationRequest, initial: dict[int, Any] | None = None) -> Any | None:
     """`calib.multiview.calibrate_multiview` over every image of the request, the known ones as
-    anchors (`options["multiview_options"]` or MultiViewOptions(max_side)); None when it failed."""
+    anchors (`options["multiview_options"]` or MultiViewOptions(max_side)), `initial`
+    ({index: Intrinsics}, e.g. a learned estimate) as an extra start; None when it failed."""
     from calib.multiview import MultiViewOptions, calibrate_multiview
 
     options = req.options.get("multiview_options") or MultiViewOptions(max_side=req.options.get("max_side", 1600))
     try:
-        return calibrate_multiview(req.inputs, options=options, known=dict(req.known))
+        extra = {"initial": initial} if initial else {}
+        return calibrate_multiview(req.inputs, options=options, known=dict(req.known), **extra)
     except Exception as exc:  # noqa: BLE001 - any failure falls down the chain
         logger.warning("multi-view calibration failed (%s); falling back", exc)
         return None
