@@ -9,7 +9,7 @@ from PIL import Image
 
 import depth
 from calib.camera import Intrinsics
-from depth.api import DepthModelUnavailable, DepthResult
+from depth.api import DepthResult
 from depth.io import (
     DepthReadError,
     kitti_lidar_depth,
@@ -100,7 +100,7 @@ def test_estimate_from_file_and_errors(tmp_path):
     assert res.points().shape == (48, 3) and np.allclose(res.points()[:, 2], 3.0)
     info = res.to_json()
     assert info["units"] == "metres" and info["depth_median"] == pytest.approx(3.0)
-    with pytest.raises(DepthModelUnavailable, match="not available in this version yet"):
+    with pytest.raises(ValueError, match="no depth UNet found"):  # the DM-Calib model needs its weights
         depth.estimate(img, cam, weights=tmp_path)
     with pytest.raises(ValueError, match="no depth source"):
         depth.estimate(img, cam)
