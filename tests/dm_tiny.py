@@ -6,6 +6,7 @@ randomly initialised from small configs (seeded). Shared by the calibration and 
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 from typing import Any
@@ -175,3 +176,14 @@ def write_malicious_checkpoint(path: str | Path, marker: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save({"weight": MarkerPickle(marker)}, path)
     return path
+
+
+@contextlib.contextmanager
+def torch_single_thread():
+    """Run torch on one thread (tiny models on a busy 2-core CI box are faster without thread contention)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -12,6 +12,12 @@ from calib import sd_components as sdc  # noqa: E402
 from tests import dm_tiny  # noqa: E402
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    with dm_tiny.torch_single_thread():
+        yield
+
+
 @pytest.fixture(scope="module")
 def base_dir(tmp_path_factory):
     return dm_tiny.write_base(tmp_path_factory.mktemp("base"), "diffusers")
