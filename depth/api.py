@@ -83,15 +83,16 @@ DMCALIB_SOURCE = "dmcalib"
 _MODEL_CACHE: dict[tuple, Any] = {}
 
 
-def load_dmdepth(weights=None, base=None, device: str = "cpu", dtype=None, allow_pickled_decoder: bool = False):
-    """A DMDepth model, loaded once per (weights, base, device, dtype) and kept (one entry)."""
+def load_dmdepth(weights=None, base=None, device: str = "cpu", dtype=None, allow_pickled_decoder: bool = False,
+                 max_side: int = 768):
+    """A DMDepth model, loaded once per (weights, base, device, dtype, ...) and kept (one entry)."""
     from depth.dmdepth import DMDepth
 
-    key = (str(weights), str(base), str(device), str(dtype), bool(allow_pickled_decoder))
+    key = (str(weights), str(base), str(device), str(dtype), bool(allow_pickled_decoder), int(max_side))
     if key not in _MODEL_CACHE:
         _MODEL_CACHE.clear()
         _MODEL_CACHE[key] = DMDepth.from_pretrained(weights, base=base, device=device, dtype=dtype,
-                                                    allow_pickled_decoder=allow_pickled_decoder)
+                                                    allow_pickled_decoder=allow_pickled_decoder, max_side=max_side)
     return _MODEL_CACHE[key]
 
 

@@ -270,9 +270,12 @@ class DMDepth:
         ranges: AngleRanges = DEFAULT_RANGES,
         attention_slicing: bool = False,
         vae_tiling: bool = False,
+        max_side: int = PROCESSING_RES,
     ) -> "DMDepth":
         """Load from a local DM-Calib folder (`root`, or $DMCALIB_WEIGHTS) and a local SD 2.1 base
-        (`base`, or $DMCALIB_BASE). Raises CheckpointError with a one-line reason and what to get."""
+        (`base`, or $DMCALIB_BASE). max_side: long side of the processing resolution (768, the
+        reference's --processing_res; the released model is trained at 768). Raises CheckpointError
+        with a one-line reason and what to get."""
         root_dir = resolve_root(root, WEIGHTS_ENV, WEIGHTS_HINT, "DM-Calib weights")
         unet_dir = find_unet_dir(root_dir, DEPTH_UNET_SUBFOLDERS, what="depth UNet")
         decoder_file = _find_decoder(unet_dir, root_dir)
@@ -291,7 +294,7 @@ class DMDepth:
         timesteps = int(parts.scheduler_config.get("num_train_timesteps", 1000))
         logger.info("DM-Calib depth: UNet %s, decoder %s, base %s", unet_dir, decoder_file, parts.paths.root)
         return cls(unet, vae, parts.tokenizer, parts.text_encoder, timesteps, device, dt,
-                   f"dmcalib:{unet_dir}", ranges)
+                   f"dmcalib:{unet_dir}", ranges, int(max_side))
 
     # --- steps ------------------------------------------------------------------------------
     def prepare(self, image: Any, intrinsics: Intrinsics) -> _Prepared:

@@ -2,10 +2,13 @@
 point cloud (binary PLY, camera frame: OpenCV axes, metres), optional mesh (normals + BiNI), and
 metric distances between pixels.
 
+With the DM-Calib weights (`--weights DIR --base DIR`, or $DMCALIB_WEIGHTS / $DMCALIB_BASE) no other
+input is needed: `export_single_view IMAGE --weights DIR --base DIR [--device cuda]`.
 Intrinsics: `--intrinsics FILE` (one intrinsics object {fx, fy, cx, cy, width, height}, or an
-intrinsics.json mapping with an entry for the image), else `calib.calibrate`.
+intrinsics.json mapping with an entry for the image), else DM-Calib (`calib.dmcalib.DMCalib`) when
+weights are given, else `calib.calibrate`.
 Depth: `--depth FILE` (.npy/.npz metres, 16-bit PNG/TIFF with --depth-scale units per metre,
-.pfm), or `--depth-weights DIR` for the DM-Calib depth model (not available in this version).
+.pfm), else the DM-Calib depth model (`depth.dmdepth.DMDepth`, `--domain`) when weights are given.
 Outputs: OUT (point cloud), OUT's stem + ".json" (summary), with --mesh OUT's stem + "_mesh.ply"
 and "_mesh.glb". `--measure u1,v1:u2,v2` (repeatable) prints "<metres> m" per pair on stdout;
 pixels are OpenCV pixel coordinates (rounded to the nearest pixel).
@@ -47,8 +50,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     "(see --depth-scale), .pfm")
     ap.add_argument("--depth-scale", type=float, default=None,
                     help="integer depth images: units per metre (default 1000 = millimetres; KITTI 256, TUM 5000)")
-    ap.add_argument("--depth-weights", type=Path, default=None,
-                    help="directory of the DM-Calib depth model (not available in this version yet)")
+    ap.add_argument("--weights", "--depth-weights", dest="weights", type=Path, default=None,
+                    help="DM-Calib weights folder (calib/ and depth/ or depth_safe/; default $DMCALIB_WEIGHTS): "
+                    "intrinsics and depth come from it unless --intrinsics / --depth are given")
+    ap.add_argument("--base", type=Path, default=None,
+                    help="local Stable Diffusion 2.1 folder (vae, text_encoder, tokenizer, scheduler; "
+                    "default $DMCALIB_BASE)")
+    ap.add_argument("--device", default="cpu", help="torch device of the DM-Calib models (default cpu; e.g. cuda)")
+    ap.add_argument("--dtype", default=None, help="float32 (default), float16 or bfloat16 (CUDA)")
+    ap.add_argument("--domain", choices=("indoor", "outdoor", "object"), default="outdoor",
+                    help="DM-Calib depth domain: prompt and metric range (50 / 150 / 10 m; default outdoor)")
+    ap.add_argument("--steps", type=int, default=20, help="DM-Calib calibration: DDIM steps (default 20)")
+    ap.add_argument("--ensemble", type=int, default=3, help="DM-Calib calibration: ensemble size (default 3)")
+    ap.add_argument("--processing-res", type=int, default=768,
+                    help="DM-Calib processing resolution, long side in px (default 768, as the models were trained)")
+    ap.add_argument("--allow-pickled-decoder", action="store_true",
+                    help="read a legacy pickled depth/vae_decoder.pth (weights_only with a class allow-list)")
     ap.add_argument("--mesh", action="store_true",
                     help="also write a mesh (normals from the depth + BiNI with the depth as prior): "
                     "<stem>_mesh.ply and <stem>_mesh.glb; needs dense depth")
@@ -123,6 +140,28 @@ def load_intrinsics(path: Path, image_path: Path, width: int, height: int):
     return cam
 
 
+def weights_folder(args: argparse.Namespace) -> Path | None:
+    """--weights, else $DMCALIB_WEIGHTS, else None."""
+    import os
+
+    from calib.sd_components import WEIGHTS_ENV
+
+    if args.weights is not None:
+        return args.weights
+    env = os.environ.get(WEIGHTS_ENV)
+    return Path(env) if env else None
+
+
+def calibrate_dmcalib(image, args: argparse.Namespace, weights: Path) -> tuple[Any, str, float]:
+    """Intrinsics of the image from the DM-Calib calibration model."""
+    from calib.dmcalib import DMCalib
+
+    model = DMCalib.from_pretrained(weights, base=args.base, device=args.device, dtype=args.dtype,
+                                    processing_res=args.processing_res)
+    result = model.calibrate(image, steps=args.steps, ensemble=args.ensemble)
+    return result.intrinsics, f"dmcalib:{weights}", float(result.confidence)
+
+
 def calibrate_image(image_path: Path) -> tuple[Any, str, float]:
     try:
         import calib
@@ -173,17 +212,33 @@ def main(argv: list[str] | None = None) -> int:
     if existing and not args.overwrite:
         raise FileExistsError(f"{', '.join(existing)}: output exists; pass --overwrite to replace it")
     pairs = [parse_measure(m) for m in args.measure]
+    if args.processing_res < 64 or args.processing_res % 64:
+        raise UserError(f"--processing-res must be a positive multiple of 64, got {args.processing_res}")
 
     image = read_image(args.image)
     W, H = image.width, image.height
+    weights = weights_folder(args)
     if args.intrinsics is not None:
         cam, cam_source, cam_conf = load_intrinsics(args.intrinsics, args.image, W, H), f"file:{args.intrinsics}", 1.0
+    elif weights is not None:
+        cam, cam_source, cam_conf = calibrate_dmcalib(image, args, weights)
     else:
         cam, cam_source, cam_conf = calibrate_image(args.image)
     logger.info("intrinsics (%s): %s", cam_source, cam)
 
-    result = depth_pkg.estimate(image, cam, depth_file=args.depth, weights=args.depth_weights,
-                                depth_scale=args.depth_scale)
+    if args.depth is not None:
+        result = depth_pkg.estimate(image, cam, depth_file=args.depth, depth_scale=args.depth_scale)
+    elif weights is not None:
+        from depth.api import load_dmdepth
+
+        model = load_dmdepth(weights, args.base, args.device, args.dtype, args.allow_pickled_decoder,
+                             max_side=args.processing_res)
+        result = depth_pkg.estimate(image, cam, source="dmcalib", model=model, domain=args.domain)
+    else:
+        raise UserError(
+            "no depth source: pass --depth FILE (a .npy/.png/.pfm depth map of the image) or --weights DIR "
+            "(the DM-Calib weights, with --base DIR: Stable Diffusion 2.1)"
+        )
     depth, valid = result.depth, result.valid
     logger.info("depth (%s): %.1f %% of the pixels valid", result.source, 100 * valid.mean())
 

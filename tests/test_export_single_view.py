@@ -95,7 +95,7 @@ def test_bad_input_gives_clear_errors(tmp_path, capsys):
                         "--measure", "7,5-20,20"], capsys)
     assert rc == 2 and "u1,v1:u2,v2" in err
     rc, err = _run_err([img, "--intrinsics", K, "--depth-weights", str(tmp_path), "-o", out], capsys)
-    assert rc == 2 and "not available in this version yet" in err
+    assert rc == 2 and "no depth UNet found" in err and "juneyoung9/DM-Calib" in err
     rc, err = _run_err([img, "--intrinsics", K, "-o", out], capsys)
     assert rc == 2 and "no depth source" in err
     sparse = np.zeros_like(depth)
@@ -185,3 +185,71 @@ def test_icl_nuim_dense_mesh(shared_datasets, tmp_path):
     z = mesh.vertices[:, 2]
     assert np.mean(np.abs(z - d[valid]) / d[valid]) < 0.01
     assert len(mesh.faces) > 1.5 * valid.sum()
+
+
+def _tiny_dmcalib_weights(tmp_path):
+    """A weights root with tiny calibration and depth UNets and a depth decoder, plus a tiny SD 2.1 base."""
+    from safetensors.torch import save_file
+
+    from tests import dm_tiny
+
+    root = dm_tiny.write_weights_root(tmp_path / "weights", "calib/unet", seed=1)
+    dm_tiny.write_weights_root(root, "depth_safe", seed=2)
+    save_file({k: v.contiguous() for k, v in dm_tiny.tiny_vae(seed=5).decoder.state_dict().items()},
+              str(root / "depth_safe" / "vae_decoder.safetensors"))
+    return root, dm_tiny.write_base(tmp_path / "base")
+
+
+def _known_camera_image_decoder(cam, res):
+    """Stand-in for DMCalib.decode_latents: the 8-bit Camera Image of `cam` in the letterbox frame
+    (a random tiny VAE decodes noise, whose fit is meaningless)."""
+    import torch
+
+    from calib.camera_image import encode, quantize_uint8
+    from calib.dmcalib import letterbox_geometry
+
+    _, (w2, h2), (left, _, top, _) = letterbox_geometry(cam.width, cam.height, res)
+    frame = np.zeros((3, res, res), np.float32)
+    frame[:, top:top + h2, left:left + w2] = quantize_uint8(encode(cam.resized_to(w2, h2))).transpose(2, 0, 1) / 255.0
+    return lambda self, latents: torch.from_numpy(frame[None]).repeat(latents.shape[0], 1, 1, 1)
+
+
+def test_tiny_dmcalib_model_end_to_end(tmp_path, capsys, monkeypatch):
+    """--weights/--base alone: K from DM-Calib, depth from DMDepth; the cloud is their back-projection."""
+    pytest.importorskip("diffusers")
+    from calib.dmcalib import DMCalib
+    from depth.dmdepth import DMDepth
+
+    root, base = _tiny_dmcalib_weights(tmp_path)
+    cam, _, rgb = _scene(tmp_path, H=24, W=32)
+    res = 128  # --processing-res: small for CI (the released models run at 768)
+    monkeypatch.setattr(DMCalib, "decode_latents", _known_camera_image_decoder(cam, res))
+    out = tmp_path / "cloud.ply"
+    rc = main([str(tmp_path / "img.png"), "--weights", str(root), "--base", str(base), "--steps", "2",
+               "--ensemble", "1", "--domain", "indoor", "--processing-res", str(res), "-o", str(out), "-q"])
+    assert rc == 0, capsys.readouterr().err
+    summary = json.loads(out.with_suffix(".json").read_text())
+    assert summary["intrinsics"]["source"].startswith("dmcalib:")
+    assert summary["depth"]["source"].startswith("dmcalib:") and summary["depth"]["domain"] == "indoor"
+    K = Intrinsics.from_dict(summary["intrinsics"])
+    assert (K.width, K.height) == (32, 24)
+    np.testing.assert_allclose([K.fx, K.fy, K.cx, K.cy], [cam.fx, cam.fy, cam.cx, cam.cy], rtol=0.02, atol=0.2)
+    expected = DMDepth.from_pretrained(root, base=base, max_side=res).estimate(rgb, K, domain="indoor")
+    cloud = read_ply(out)
+    pts = cloud["points"].astype(np.float64)
+    assert len(pts) == int(expected.valid.sum())
+    np.testing.assert_allclose(pts, expected.points(), rtol=1e-5, atol=1e-5)
+    # geometry: z is the model's depth and each point projects back onto its pixel with K
+    v, u = np.nonzero(expected.valid)
+    np.testing.assert_allclose(pts[:, 2], expected.depth[v, u], rtol=1e-6)
+    np.testing.assert_allclose(K.project(pts), np.c_[u, v], atol=1e-3)
+    # with --intrinsics the given K is used and only the depth model runs
+    out2 = tmp_path / "cloud2.ply"
+    rc = main([str(tmp_path / "img.png"), "--intrinsics", str(tmp_path / "K.json"), "--weights", str(root),
+               "--base", str(base), "--processing-res", str(res), "-o", str(out2), "-q"])
+    assert rc == 0
+    expected2 = DMDepth.from_pretrained(root, base=base, max_side=res).estimate(rgb, cam, domain="outdoor")
+    np.testing.assert_allclose(read_ply(out2)["points"], expected2.points(), rtol=1e-5, atol=1e-5)
+    rc, err = _run_err([str(tmp_path / "img.png"), "--weights", str(root), "--base", str(tmp_path / "nobase"),
+                        "-o", str(tmp_path / "c3.ply")], capsys)
+    assert rc == 2 and "Stable Diffusion 2.1 base folder does not exist" in err
