@@ -266,7 +266,7 @@ class DMCalib:
         """DDIM (eta 0, v-prediction) from `noise` conditioned on `image_latents` (same shape
         [B, 4, r, r]); returns the final latents. Rows go through the UNet in chunks of `max_batch`."""
         import torch
-        from tqdm.auto import tqdm
+        from tqdm import tqdm
 
         from calib.sd_components import make_ddim_scheduler
 
