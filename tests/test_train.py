@@ -162,3 +162,20 @@ def test_training_is_seeded(toy):
         cfg = TrainConfig(base=base, out=root / f"seeded{k}", steps=3, batch_size=1, lr=1e-3, resolution=64, seed=7)
         runs.append(train(sets, cfg, progress=False).losses)
     assert runs[0] == runs[1]
+
+
+def test_train_dmcalib_command(toy, tmp_path):
+    from pipelines.train_dmcalib import main
+
+    _, base, _ = toy
+    folder = tmp_path / "set"
+    folder.mkdir()
+    _write_image(folder / "a.png", np.random.default_rng(4).random((48, 64, 3)))
+    (folder / "intrinsics.json").write_text(json.dumps({"a.png": Intrinsics(50, 50, 31.5, 23.5, 64, 48).to_dict()}))
+    out = tmp_path / "run"
+    argv = [str(folder), "--base", str(base), "--out", str(out), "--steps", "2", "--resolution", "64", "-q"]
+    assert main(argv) == 0
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["summary"]["steps_done"] == 2 and summary["datasets"] == {"set": 1}
+    assert (out / "calib" / "unet" / "config.json").is_file()
+    assert main([str(tmp_path / "nothing"), "--base", str(base), "--out", str(tmp_path / "r2"), "-q"]) == 2
