@@ -285,8 +285,7 @@ class DMDepth:
         unet = load_unet(unet_dir, 8, 4, device, dt, what="depth UNet")
         parts = load_base(base, device, dt)
         vae = parts.vae
-        load_depth_decoder(decoder_file, vae, allow_pickled_decoder)
-        vae.to(device=device, dtype=dt)
+        load_depth_decoder(decoder_file, vae, allow_pickled_decoder)  # copies into vae's device / dtype
         if attention_slicing:
             unet.set_attention_slice("auto")
         if vae_tiling:
