@@ -17,7 +17,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
@@ -34,7 +34,7 @@ class PeakMemory:
         with open("/proc/self/statm") as fh:
             return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
-    def __enter__(self) -> "PeakMemory":
+    def __enter__(self) -> Self:
         import torch
 
         if self.device.startswith("cuda"):
@@ -53,7 +53,7 @@ class PeakMemory:
         while not self._stop.wait(0.005):
             self._peak = max(self._peak, self._rss())
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         import torch
 
         if self.device.startswith("cuda"):

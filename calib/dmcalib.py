@@ -42,10 +42,10 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "DMCalib",
-    "DMCalibResult",
     "IMAGE_LATENT_SCALE",
     "PROCESSING_RES",
+    "DMCalib",
+    "DMCalibResult",
     "confidence_from_spread",
     "estimate_dmcalib",
     "letterbox_geometry",
@@ -128,7 +128,7 @@ def letterbox_geometry(width: int, height: int, res: int = PROCESSING_RES) -> tu
     return (w1, h1), (w2, h2), (left, res - w2 - left, top, res - h2 - top)
 
 
-def preprocess(image: Any, res: int = PROCESSING_RES) -> tuple["torch.Tensor", tuple[int, int], tuple[int, int], tuple[int, int, int, int]]:
+def preprocess(image: Any, res: int = PROCESSING_RES) -> tuple[torch.Tensor, tuple[int, int], tuple[int, int], tuple[int, int, int, int]]:
     """Image (path, LoadedImage or H x W x 3 array) -> ([1, 3, res, res] float32 in [-1, 1], original
     (W, H), processing (w, h), padding (left, right, top, bottom)); letterbox bands are -1."""
     import torch
@@ -161,18 +161,22 @@ class DMCalib:
         self,
         unet: Any,
         vae: Any,
-        prompt_embeds: "torch.Tensor",
+        prompt_embeds: torch.Tensor,
         scheduler_config: dict[str, Any],
         *,
-        device: "str | torch.device" = "cpu",
-        dtype: "torch.dtype | str | None" = None,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype | str | None = None,
         processing_res: int = PROCESSING_RES,
         ranges: AngleRanges = DEFAULT_RANGES,
         max_batch: int | None = None,
     ) -> None:
         import torch
 
-        from calib.sd_components import CheckpointError, make_ddim_scheduler, torch_dtype
+        from calib.sd_components import (
+            CheckpointError,
+            make_ddim_scheduler,
+            torch_dtype,
+        )
 
         if getattr(unet.config, "in_channels", None) != 8:
             raise CheckpointError(f"calibration UNet has in_channels={getattr(unet.config, 'in_channels', None)}, needs 8")
@@ -203,8 +207,8 @@ class DMCalib:
         cls,
         root: str | Path | None = None,
         base: str | Path | None = None,
-        device: "str | torch.device" = "cpu",
-        dtype: "torch.dtype | str | None" = None,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype | str | None = None,
         *,
         subfolders: Sequence[str] | None = None,
         attention_slicing: bool = False,
@@ -212,7 +216,7 @@ class DMCalib:
         processing_res: int = PROCESSING_RES,
         ranges: AngleRanges = DEFAULT_RANGES,
         max_batch: int | None = None,
-    ) -> "DMCalib":
+    ) -> DMCalib:
         """Load from a local DM-Calib weights folder (`root`, or $DMCALIB_WEIGHTS; UNet in `calib/unet/`,
         `calib/` or `calib2/`, in_channels 8) and a local SD 2.1 base (`base`, or $DMCALIB_BASE).
 
@@ -223,8 +227,15 @@ class DMCalib:
         import torch
 
         from calib.sd_components import (
-            CALIB_UNET_SUBFOLDERS, WEIGHTS_ENV, WEIGHTS_HINT, find_unet_dir, load_base, load_unet,
-            prompt_embedding, resolve_root, torch_dtype,
+            CALIB_UNET_SUBFOLDERS,
+            WEIGHTS_ENV,
+            WEIGHTS_HINT,
+            find_unet_dir,
+            load_base,
+            load_unet,
+            prompt_embedding,
+            resolve_root,
+            torch_dtype,
         )
 
         dt = torch_dtype(dtype)
@@ -248,7 +259,7 @@ class DMCalib:
         return model
 
     # .. the three stages ........................................................................
-    def encode_image(self, image: "torch.Tensor") -> "torch.Tensor":
+    def encode_image(self, image: torch.Tensor) -> torch.Tensor:
         """[B, 3, R, R] in [-1, 1] -> image latents [B, 4, R/8, R/8] (encoder mean x 0.18215)."""
         import torch
 
@@ -258,11 +269,11 @@ class DMCalib:
 
     def denoise(
         self,
-        image_latents: "torch.Tensor",
-        noise: "torch.Tensor",
+        image_latents: torch.Tensor,
+        noise: torch.Tensor,
         steps: int = 20,
         progress: bool = False,
-    ) -> "torch.Tensor":
+    ) -> torch.Tensor:
         """DDIM (eta 0, v-prediction) from `noise` conditioned on `image_latents` (same shape
         [B, 4, r, r]); returns the final latents. Rows go through the UNet in chunks of `max_batch`."""
         import torch
@@ -279,18 +290,19 @@ class DMCalib:
         out = []
         for start in range(0, rows, chunk):
             cond = image_latents[start : start + chunk].to(self.device, self.dtype)
-            latents = noise[start : start + chunk].to(self.device, self.dtype) * scheduler.init_noise_sigma
+            # The scheduler works in float32 (as the latents); only the UNet runs in `dtype`.
+            latents = noise[start : start + chunk].to(self.device, torch.float32) * scheduler.init_noise_sigma
             embeds = self.prompt_embeds.expand(cond.shape[0], -1, -1)
             bar = tqdm(scheduler.timesteps, desc="DM-Calib", leave=False, disable=not progress)
             with torch.no_grad():
                 for t in bar:
-                    x = torch.cat([scheduler.scale_model_input(latents, t), cond], dim=1)
-                    v = self.unet(x, t, encoder_hidden_states=embeds, return_dict=False)[0]
+                    x = torch.cat([scheduler.scale_model_input(latents, t).to(self.dtype), cond], dim=1)
+                    v = self.unet(x, t, encoder_hidden_states=embeds, return_dict=False)[0].float()
                     latents = scheduler.step(v, t, latents, eta=0.0, return_dict=False)[0]
             out.append(latents)
         return torch.cat(out, dim=0)
 
-    def decode_latents(self, latents: "torch.Tensor") -> "torch.Tensor":
+    def decode_latents(self, latents: torch.Tensor) -> torch.Tensor:
         """Latents [B, 4, r, r] -> 8-bit-quantised Camera Images [B, 3, R, R] float32 in [0, 1]."""
         import torch
 
@@ -306,7 +318,7 @@ class DMCalib:
         return torch.cat(out, dim=0).cpu()
 
     # .. the public call ........................................................................
-    def initial_noise(self, seed: int, ensemble: int) -> "torch.Tensor":
+    def initial_noise(self, seed: int, ensemble: int) -> torch.Tensor:
         """Seeded N(0, 1) noise [ensemble, 4, r, r] (float32, CPU generator)."""
         import torch
 
@@ -322,7 +334,7 @@ class DMCalib:
         latents: Any = None,
         *,
         progress: bool = False,
-    ) -> "DMCalibResult | list[DMCalibResult]":
+    ) -> DMCalibResult | list[DMCalibResult]:
         """Calibrate one image (path, LoadedImage or H x W x 3 array) -> DMCalibResult, or a list of
         images -> list of results (processed together: all members of all images in one UNet batch,
         unless `max_batch` limits it; every image gets the same seeded noise, as the reference).
@@ -349,7 +361,7 @@ class DMCalib:
         logger.debug("DM-Calib: %d image(s), latents %s", len(images), shape)
         return results[0] if single else results
 
-    def _noise_for(self, n_images: int, latents: Any, seed: int, ensemble: int, single: bool) -> "torch.Tensor":
+    def _noise_for(self, n_images: int, latents: Any, seed: int, ensemble: int, single: bool) -> torch.Tensor:
         import torch
 
         shape = (ensemble, 4, self.latent_side, self.latent_side)

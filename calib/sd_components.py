@@ -32,13 +32,13 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "BASE_ENV",
     "BASE_HINT",
-    "BaseComponents",
-    "BasePaths",
     "CALIB_UNET_SUBFOLDERS",
-    "CheckpointError",
     "DEPTH_UNET_SUBFOLDERS",
     "WEIGHTS_ENV",
     "WEIGHTS_HINT",
+    "BaseComponents",
+    "BasePaths",
+    "CheckpointError",
     "find_unet_dir",
     "load_base",
     "load_scheduler_config",
@@ -91,7 +91,7 @@ class CheckpointError(CalibrationError):
 
 
 # --- small helpers ----------------------------------------------------------------------------
-def torch_dtype(dtype: "str | torch.dtype | None") -> "torch.dtype":
+def torch_dtype(dtype: str | torch.dtype | None) -> torch.dtype:
     """"float32" / "fp16" / "bfloat16" / a torch.dtype / None (float32) -> torch.dtype."""
     import torch
 
@@ -145,7 +145,7 @@ def _weights_file(folder: Path) -> Path | None:
 
 
 # --- safe state-dict loading ------------------------------------------------------------------
-def load_state_dict_file(path: str | Path) -> "dict[str, torch.Tensor]":
+def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     """Tensors of a checkpoint file, without executing code from it.
 
     `.safetensors` through safetensors; anything else through `torch.load(weights_only=True)` with no
@@ -158,11 +158,12 @@ def load_state_dict_file(path: str | Path) -> "dict[str, torch.Tensor]":
     if not path.is_file():
         raise CheckpointError(f"{path}: missing")
     if path.suffix == ".safetensors":
+        from safetensors import SafetensorError
         from safetensors.torch import load_file
 
         try:
             return load_file(str(path))
-        except Exception as exc:  # safetensors raises its own error types
+        except (SafetensorError, OSError, ValueError) as exc:
             raise CheckpointError(f"{path}: not a valid safetensors file ({exc})") from None
     try:
         data = torch.load(str(path), map_location="cpu", weights_only=True)
@@ -197,8 +198,8 @@ def load_unet(
     folder: str | Path,
     in_channels: int = 8,
     out_channels: int = 4,
-    device: "str | torch.device" = "cpu",
-    dtype: "str | torch.dtype | None" = None,
+    device: str | torch.device = "cpu",
+    dtype: str | torch.dtype | None = None,
     what: str = "UNet",
 ) -> Any:
     """`diffusers.UNet2DConditionModel` from `folder` (config.json + weights), checked BEFORE loading.
@@ -228,7 +229,7 @@ def load_unet(
     return unet.to(device).eval()
 
 
-def _load_diffusers_model(cls: Any, folder: Path, weights: Path, config: dict[str, Any], dtype: "torch.dtype") -> Any:
+def _load_diffusers_model(cls: Any, folder: Path, weights: Path, config: dict[str, Any], dtype: torch.dtype) -> Any:
     if weights.suffix == ".safetensors":
         variant = "fp16" if weights.name.endswith(".fp16.safetensors") else None
         standard = weights.name in ("diffusion_pytorch_model.safetensors", "diffusion_pytorch_model.fp16.safetensors")
@@ -315,7 +316,7 @@ def resolve_base(base: str | Path | None = None) -> BasePaths:
     raise CheckpointError(f"{best[1]}: incomplete Stable Diffusion 2.1 base, missing {', '.join(best[2])}; {BASE_HINT}")
 
 
-def load_vae(folder: str | Path, device: "str | torch.device" = "cpu", dtype: "str | torch.dtype | None" = None) -> Any:
+def load_vae(folder: str | Path, device: str | torch.device = "cpu", dtype: str | torch.dtype | None = None) -> Any:
     """`diffusers.AutoencoderKL` from a local folder (safetensors, or a tensors-only .bin)."""
     from diffusers import AutoencoderKL
 
@@ -327,7 +328,7 @@ def load_vae(folder: str | Path, device: "str | torch.device" = "cpu", dtype: "s
     return _load_diffusers_model(AutoencoderKL, folder, weights, config, torch_dtype(dtype)).to(device).eval()
 
 
-def load_text_encoder(folder: str | Path, device: "str | torch.device" = "cpu", dtype: "str | torch.dtype | None" = None) -> Any:
+def load_text_encoder(folder: str | Path, device: str | torch.device = "cpu", dtype: str | torch.dtype | None = None) -> Any:
     """`transformers.CLIPTextModel` from a local folder (safetensors, or a tensors-only .bin)."""
     from transformers import CLIPTextConfig, CLIPTextModel
 
@@ -400,8 +401,8 @@ class BaseComponents:
 
 def load_base(
     base: str | Path | None = None,
-    device: "str | torch.device" = "cpu",
-    dtype: "str | torch.dtype | None" = None,
+    device: str | torch.device = "cpu",
+    dtype: str | torch.dtype | None = None,
     with_text_encoder: bool = True,
 ) -> BaseComponents:
     """Resolve and load the VAE, text encoder, tokenizer and scheduler config of a local SD 2.1."""
@@ -416,7 +417,7 @@ def load_base(
     return BaseComponents(paths, vae, text_encoder, tokenizer, scheduler_config)
 
 
-def prompt_embedding(tokenizer: Any, text_encoder: Any, prompt: str = "") -> "torch.Tensor":
+def prompt_embedding(tokenizer: Any, text_encoder: Any, prompt: str = "") -> torch.Tensor:
     """Text-encoder `last_hidden_state` of `prompt` tokenized WITHOUT padding: [1, n_tokens, dim].
 
     For the empty prompt that is BOS + EOS, i.e. [1, 2, 1024] with SD 2.1 (the DM-Calib conditioning).

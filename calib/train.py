@@ -50,12 +50,12 @@ __all__ = [
     "augment_scale_crop",
     "dataset_from_colmap",
     "dataset_from_folder",
-    "letterbox_sample",
     "encode_pair",
+    "letterbox_sample",
     "make_noise_scheduler",
     "multires_noise",
-    "v_prediction_loss",
     "train",
+    "v_prediction_loss",
     "widen_conv_in",
 ]
 
@@ -149,8 +149,8 @@ def augment_scale_crop(rgb: np.ndarray, k: Intrinsics, rng: np.random.Generator,
 
     height, width = rgb.shape[:2]
     rx, ry = rng.uniform(1.0, max_scale, size=2)
-    ox = int(rng.integers(0, max(1, int(math.floor(width * rx - width)) + 1)))
-    oy = int(rng.integers(0, max(1, int(math.floor(height * ry - height)) + 1)))
+    ox = int(rng.integers(0, max(1, math.floor(width * rx - width) + 1)))
+    oy = int(rng.integers(0, max(1, math.floor(height * ry - height) + 1)))
     # destination pixel (u, v) <- enlarged (u + ox, v + oy) <- source ((u + ox + 0.5) / rx - 0.5, ...)
     M = np.array([[1.0 / rx, 0.0, (ox + 0.5) / rx - 0.5], [0.0, 1.0 / ry, (oy + 0.5) / ry - 0.5]])
     out = cv2.warpAffine(rgb, M, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT)
@@ -180,7 +180,7 @@ def letterbox_sample(
 
     height, width = rgb.shape[:2]
     _, (w2, h2), padding = letterbox_geometry(width, height, res)
-    left, right, top, bottom = padding
+    left, _right, top, _bottom = padding
     interp = cv2.INTER_AREA if w2 < width else cv2.INTER_CUBIC
     small = np.clip(cv2.resize(np.asarray(rgb, np.float32), (w2, h2), interpolation=interp), 0.0, 1.0)
     k_small = k.resized_to(w2, h2)
@@ -199,7 +199,7 @@ def letterbox_sample(
     return out_img, out_cam, padding
 
 
-def multires_noise(shape: Sequence[int], generator: "torch.Generator", iterations: int = 6, discount: float = 0.3) -> "torch.Tensor":
+def multires_noise(shape: Sequence[int], generator: torch.Generator, iterations: int = 6, discount: float = 0.3) -> torch.Tensor:
     """Pyramid ("multi-resolution") noise: N(0, 1) plus bilinearly upsampled coarser N(0, 1) layers
     with weights discount^i at scales 1/2^i, renormalised to unit std per sample (CPU, float32)."""
     import torch
@@ -284,7 +284,13 @@ class TrainSummary:
 
 
 def _load_training_unet(config: TrainConfig, base_root: Path) -> Any:
-    from calib.sd_components import CALIB_UNET_SUBFOLDERS, CheckpointError, find_unet_dir, load_unet, read_config
+    from calib.sd_components import (
+        CALIB_UNET_SUBFOLDERS,
+        CheckpointError,
+        find_unet_dir,
+        load_unet,
+        read_config,
+    )
 
     if config.init is not None:
         return load_unet(find_unet_dir(config.init, CALIB_UNET_SUBFOLDERS), 8, 4, what="calibration UNet")
@@ -330,7 +336,7 @@ def make_noise_scheduler(scheduler_config: dict[str, Any]) -> Any:
     return DDPMScheduler.from_config(clean)
 
 
-def encode_pair(vae: Any, images: "torch.Tensor", cams: "torch.Tensor") -> tuple["torch.Tensor", "torch.Tensor"]:
+def encode_pair(vae: Any, images: torch.Tensor, cams: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Frozen-VAE latents: (image latent x 0.18215, Camera-Image latent x scaling_factor), encoder means."""
     import torch
 
@@ -343,9 +349,9 @@ def encode_pair(vae: Any, images: "torch.Tensor", cams: "torch.Tensor") -> tuple
 
 
 def v_prediction_loss(
-    unet: Any, embeds: "torch.Tensor", scheduler: Any, cond: "torch.Tensor", target: "torch.Tensor",
-    noise: "torch.Tensor", t: "torch.Tensor",
-) -> "torch.Tensor":
+    unet: Any, embeds: torch.Tensor, scheduler: Any, cond: torch.Tensor, target: torch.Tensor,
+    noise: torch.Tensor, t: torch.Tensor,
+) -> torch.Tensor:
     """MSE between unet([noisy target latent, image latent], t) and the v-target of `scheduler`."""
     import torch
 

@@ -50,7 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def load_training_set(spec: str):
     """One DATA argument -> calib.train.TrainDataset."""
-    from calib.train import TrainDataset, TrainSample, dataset_from_colmap, dataset_from_folder
+    from calib.train import (
+        TrainDataset,
+        TrainSample,
+        dataset_from_colmap,
+        dataset_from_folder,
+    )
 
     path = Path(spec)
     if path.is_dir() and (path / "intrinsics.json").is_file():

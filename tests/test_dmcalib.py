@@ -13,13 +13,18 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 pytest.importorskip("transformers")
 
-from calib.camera import Intrinsics  # noqa: E402
-from calib.camera_image import encode  # noqa: E402
-from calib.dmcalib import (  # noqa: E402
-    DMCalib, DMCalibResult, confidence_from_spread, estimate_dmcalib, letterbox_geometry, preprocess,
+from calib.camera import Intrinsics
+from calib.camera_image import encode
+from calib.dmcalib import (
+    DMCalib,
+    DMCalibResult,
+    confidence_from_spread,
+    estimate_dmcalib,
+    letterbox_geometry,
+    preprocess,
 )
-from calib.sd_components import CheckpointError  # noqa: E402
-from tests import dm_tiny  # noqa: E402
+from calib.sd_components import CheckpointError
+from tests import dm_tiny
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -257,7 +262,7 @@ def test_from_pretrained_runs_the_real_components(checkpoint):
 
 
 def test_from_pretrained_rejects_wrong_pieces(tmp_path, checkpoint, monkeypatch):
-    weights, base = checkpoint
+    _weights, base = checkpoint
     four = dm_tiny.write_weights_root(tmp_path / "four", "calib/unet", unet=dm_tiny.tiny_unet(in_channels=4))
     with pytest.raises(CheckpointError, match="in_channels=4"):
         DMCalib.from_pretrained(four, base=base)
@@ -276,7 +281,7 @@ def test_estimator_reads_options_and_environment(checkpoint, monkeypatch):
     K = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
     model = DMCalib.from_pretrained(None, processing_res=64)
     model.vae = PassThroughVAE([true_map(K, 64)], ensemble=2)
-    import calib.dmcalib as dmcalib
+    from calib import dmcalib
 
     monkeypatch.setattr(dmcalib, "_cached_model", lambda *a, **k: model)
     request = SimpleNamespace(inputs=[np.zeros((48, 64, 3), np.float32)], names=["a"], sizes=[(64, 48)], known={},
@@ -285,3 +290,19 @@ def test_estimator_reads_options_and_environment(checkpoint, monkeypatch):
     assert est.intrinsics.fx == pytest.approx(60.0, rel=0.02) and 0 < est.confidence <= 0.95
     assert "2 member(s)" in est.note and est.extra["spread"]["fx"] == 0.0
     assert math.isfinite(est.intrinsics.cx)
+
+
+def test_bfloat16_runs_and_stays_close_to_float32(checkpoint):
+    weights, base = checkpoint
+    ref = DMCalib.from_pretrained(weights, base=base, processing_res=64)
+    half = DMCalib.from_pretrained(weights, base=base, processing_res=64, dtype="bfloat16")
+    assert next(half.unet.parameters()).dtype == torch.bfloat16
+    image = torch.rand(1, 3, 64, 64) * 2 - 1
+    maps = []
+    for model in (ref, half):
+        cond = model.encode_image(image).repeat(2, 1, 1, 1)
+        final = model.denoise(cond, model.initial_noise(1, 2), steps=3)
+        assert final.dtype == torch.float32  # the scheduler state stays float32
+        maps.append(model.decode_latents(final))
+    assert maps[1].dtype == torch.float32
+    assert float((maps[0] - maps[1]).abs().mean()) < 0.05

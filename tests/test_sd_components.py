@@ -8,8 +8,8 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 pytest.importorskip("transformers")
 
-from calib import sd_components as sdc  # noqa: E402
-from tests import dm_tiny  # noqa: E402
+from calib import sd_components as sdc
+from tests import dm_tiny
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -11,15 +11,26 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 pytest.importorskip("transformers")
 
-from calib.camera import Intrinsics  # noqa: E402
-from calib.camera_image import encode  # noqa: E402
-from calib.dmcalib import DMCalib, letterbox_geometry  # noqa: E402
-from calib.sd_components import load_base, prompt_embedding  # noqa: E402
-from calib.train import (  # noqa: E402
-    TrainConfig, TrainDataset, TrainSample, augment_scale_crop, dataset_from_colmap, dataset_from_folder,
-    encode_pair, letterbox_sample, make_noise_scheduler, multires_noise, train, v_prediction_loss, widen_conv_in,
+from calib.camera import Intrinsics
+from calib.camera_image import encode
+from calib.dmcalib import DMCalib, letterbox_geometry
+from calib.sd_components import load_base, prompt_embedding
+from calib.train import (
+    TrainConfig,
+    TrainDataset,
+    TrainSample,
+    augment_scale_crop,
+    dataset_from_colmap,
+    dataset_from_folder,
+    encode_pair,
+    letterbox_sample,
+    make_noise_scheduler,
+    multires_noise,
+    train,
+    v_prediction_loss,
+    widen_conv_in,
 )
-from tests import dm_tiny  # noqa: E402
+from tests import dm_tiny
 
 
 @pytest.fixture(autouse=True, scope="module")
