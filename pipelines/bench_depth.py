@@ -156,16 +156,19 @@ def predict_recon(ds, args: argparse.Namespace, work: Path,
 
 
 # --- evaluation ------------------------------------------------------------------------------
-def evaluate(ds, pred: Prediction, source: str, max_depth: float | None) -> list[dict[str, Any]]:
-    """Rows (metric when meaningful, scale) of one source on one dataset."""
+def evaluate(ds, pred: Prediction, source: str, max_depth: float | None) -> tuple[list[dict[str, Any]], int]:
+    """Rows (metric when meaningful, scale) of one source on one dataset, and the number of valid
+    ground-truth pixels (in range) over all views (the denominator of the coverage)."""
     from depth.metrics import aggregate, depth_metrics
 
     alignments = ("metric", "scale") if pred.metric else ("scale",)
     per: dict[str, list] = {a: [] for a in alignments}
+    gt_pixels = 0
     for view in ds.views:
+        gt = ground_truth(ds, view)
+        gt_pixels += int(((gt >= MIN_DEPTH) & (gt <= (max_depth if max_depth is not None else np.inf))).sum())
         if view.name not in pred.depths:
             continue
-        gt = ground_truth(ds, view)
         p = resize_nearest(pred.depths[view.name], gt.shape)
         for a in alignments:
             try:
@@ -179,7 +182,7 @@ def evaluate(ds, pred: Prediction, source: str, max_depth: float | None) -> list
         else:
             values = {k: None for k in ROW_KEYS[3:-1]} | {"pixels": 0}
         rows.append({"dataset": ds.name, "source": source, "alignment": a, **values})
-    return rows
+    return rows, gt_pixels
 
 
 def markdown(rows: list[dict[str, Any]], notes: list[str]) -> str:
@@ -226,10 +229,12 @@ def bench(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[str]]:
                 pred = predict_dmcalib(ds, args, args.domain or defaults["domain"])
             else:
                 pred = predict_recon(ds, args, work)
-            ds_rows = evaluate(ds, pred, label, max_depth)
+            ds_rows, gt_pixels = evaluate(ds, pred, label, max_depth)
             rows += ds_rows
             cap = f"depth ≤ {max_depth:g} m" if max_depth else "no depth cap"
-            parts = [f"{ds.name} / {label}: {len(pred.depths)}/{len(ds.views)} views, {cap}"]
+            coverage = 100.0 * ds_rows[-1]["pixels"] / max(gt_pixels, 1)
+            parts = [f"{ds.name} / {label}: {len(pred.depths)}/{len(ds.views)} views, {cap}, "
+                     f"{coverage:.1f} % of the valid ground-truth pixels evaluated"]
             if pred.note:
                 parts.append(pred.note)
             if pred.missing:

@@ -82,6 +82,7 @@ def test_recon_source_reports_scale_only_without_metric_scale(tmp_path, monkeypa
     assert rows[0]["pixels"] == 12 * 16
     text = capsys.readouterr().out
     assert "metric row not meaningful" in text and "no prediction for b.png" in text
+    assert "1/2 views" in text and f"{100 * 192 / 383:.1f} % of the valid ground-truth pixels" in text
 
     def failed(scene_dir, out, args):
         return 2
