@@ -341,6 +341,12 @@ class DMCalib:
 
         latents: [ensemble, 4, R/8, R/8] initial noise replacing the seeded one (for a list: one
         such tensor per image, or [n_images · ensemble, 4, R/8, R/8]).
+
+        The intrinsics are at the original image size in the OpenCV convention; the reference's
+        -0.5 px principal-point bias is NOT reproduced (pass the result through
+        `Intrinsics(fx, fy, cx - 0.5, cy - 0.5, ...)` to imitate it). Gray / RGBA / 16-bit inputs are
+        converted to 8-bit RGB first (the reference feeds them to the VAE unconverted).
+        Raises ValueError when a Camera Image cannot be fitted (e.g. fully saturated).
         """
         import torch
 

@@ -263,6 +263,8 @@ class TrainConfig:
     grad_clip: float = 1.0
     ranges: AngleRanges = DEFAULT_RANGES
     log_every: int = 10
+    gradient_checkpointing: bool = False
+    bf16_autocast: bool = False  # CUDA: UNet forward/backward under bfloat16 autocast (weights stay float32)
 
     def to_json(self) -> dict[str, Any]:
         data = asdict(self)
@@ -402,6 +404,8 @@ def train(
     else:
         unet = _load_training_unet(config, comps.paths.root)
     unet = unet.to(device).train().requires_grad_(True)
+    if config.gradient_checkpointing:
+        unet.enable_gradient_checkpointing()
     optimizer = torch.optim.AdamW(unet.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     rng = np.random.default_rng(config.seed)
     gen = torch.Generator("cpu").manual_seed(config.seed)
@@ -435,7 +439,8 @@ def train(
         cond, target_latent = encode_pair(vae, images, cams)
         noise = multires_noise(tuple(target_latent.shape), gen, config.noise_iterations, config.noise_discount).to(device)
         t = torch.randint(0, num_t, (target_latent.shape[0],), generator=gen).to(device)
-        loss = v_prediction_loss(unet, embeds, noise_scheduler, cond, target_latent, noise, t)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.bf16_autocast):
+            loss = v_prediction_loss(unet, embeds, noise_scheduler, cond, target_latent, noise, t)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if config.grad_clip:

@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-every", type=int, default=d.save_every, help="checkpoint every N steps (and at the end)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--device", default=d.device, help="cpu, cuda, cuda:1, ...")
+    p.add_argument("--gradient-checkpointing", action="store_true", help="trade compute for UNet activation memory")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the UNet (CUDA); weights stay float32")
     p.add_argument("--overwrite", action="store_true", help="start afresh in an existing OUT that holds no training state")
     p.add_argument("-q", "--quiet", action="store_true")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -91,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         weight_decay=args.weight_decay, resolution=args.resolution, max_scale=args.max_scale,
         scale_prob=args.scale_prob, letterbox_prob=args.letterbox_prob, noise_iterations=args.noise_iterations,
         noise_discount=args.noise_discount, save_every=args.save_every, seed=args.seed, device=args.device,
+        gradient_checkpointing=args.gradient_checkpointing, bf16_autocast=args.bf16,
     )
     summary = train(datasets, config, progress=not args.quiet)
     write_json(args.out / "train_summary.json", {"config": config.to_json(), "summary": summary.to_json(),

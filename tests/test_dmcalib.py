@@ -306,3 +306,29 @@ def test_bfloat16_runs_and_stays_close_to_float32(checkpoint):
         maps.append(model.decode_latents(final))
     assert maps[1].dtype == torch.float32
     assert float((maps[0] - maps[1]).abs().mean()) < 0.05
+
+
+def test_estimator_reports_an_unfittable_map_as_a_failed_estimate(monkeypatch):
+    K = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    flat = -np.ones((64, 64, 3), np.float32)  # every angle saturated: nothing to fit
+
+    class KeyedVAE(PassThroughVAE):
+        """Dark images get the unfittable map, bright ones the true one."""
+
+        def decode(self, z, return_dict=True):
+            keys = [int(float(x.mean()) > 0) for x in self.encoded[-1]]
+            rows = [self.maps[keys[(self.row + k) // self.ensemble]] for k in range(z.shape[0])]
+            self.row += z.shape[0]
+            return (torch.stack(rows),)
+
+    model = DMCalib(ZeroUNet(), KeyedVAE([flat, true_map(K, 64)], ensemble=2), EMBED, scheduler_config(),
+                    processing_res=64)
+    from calib import dmcalib
+
+    monkeypatch.setattr(dmcalib, "_cached_model", lambda *a, **k: model)
+    dark, bright = np.zeros((48, 64, 3), np.float32), np.ones((48, 64, 3), np.float32)
+    request = SimpleNamespace(inputs=[dark, bright], names=["a", "b"], sizes=[(64, 48)] * 2, known={},
+                              options={"steps": 1, "ensemble": 2, "dmcalib_weights": "x"})
+    first, second = estimate_dmcalib(request)
+    assert first.intrinsics is None and "could not be fitted" in first.note and first.confidence == 0.0
+    assert second.intrinsics.fx == pytest.approx(60.0, rel=0.02)

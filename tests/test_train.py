@@ -184,7 +184,8 @@ def test_train_dmcalib_command(toy, tmp_path):
     _write_image(folder / "a.png", np.random.default_rng(4).random((48, 64, 3)))
     (folder / "intrinsics.json").write_text(json.dumps({"a.png": Intrinsics(50, 50, 31.5, 23.5, 64, 48).to_dict()}))
     out = tmp_path / "run"
-    argv = [str(folder), "--base", str(base), "--out", str(out), "--steps", "2", "--resolution", "64", "-q"]
+    argv = [str(folder), "--base", str(base), "--out", str(out), "--steps", "2", "--resolution", "64", "-q",
+            "--gradient-checkpointing", "--bf16"]
     assert main(argv) == 0
     summary = json.loads((out / "train_summary.json").read_text())
     assert summary["summary"]["steps_done"] == 2 and summary["datasets"] == {"set": 1}
