@@ -110,6 +110,7 @@ def estimate(
     scale_10: bool = True,
     domain_specify: bool = True,
     allow_pickled_decoder: bool = False,
+    processing_res: int = 768,
     model: Any = None,
     **options: Any,
 ) -> DepthResult:
@@ -121,7 +122,8 @@ def estimate(
         `depth_scale` units per metre (default 1000), float TIFF, .pfm); see depth.io.read_depth.
     dmcalib: needs `intrinsics`; weights (DM-Calib folder, else $DMCALIB_WEIGHTS), base (SD 2.1
         folder, else $DMCALIB_BASE), device, dtype, domain ("indoor" | "outdoor" | "object"),
-        scale_10, domain_specify as `DMDepth.estimate`; `model` reuses a loaded DMDepth.
+        scale_10, domain_specify as `DMDepth.estimate`; processing_res (long side, 768 as trained);
+        `model` reuses a loaded DMDepth.
     Exactly one source is needed. Raises ValueError (DepthReadError, calib.sd_components.CheckpointError
     for missing weights) with a one-line reason.
     """
@@ -143,7 +145,7 @@ def estimate(
         if intrinsics is None:
             raise ValueError("the DM-Calib depth model needs the image's intrinsics (its Camera Image is built from them)")
         if model is None:
-            model = load_dmdepth(weights, base, device, dtype, allow_pickled_decoder)
+            model = load_dmdepth(weights, base, device, dtype, allow_pickled_decoder, max_side=processing_res)
         return model.estimate(image, intrinsics, domain=domain, scale_10=scale_10, domain_specify=domain_specify)
     if depth_file is None:
         raise ValueError(

@@ -28,9 +28,10 @@ from __future__ import annotations
 
 import logging
 import pickle
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -57,20 +58,20 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "DMDepth",
-    "DOMAIN_PROMPTS",
+    "DECODER_NAMES",
     "DOMAIN_MAX_DEPTH_M",
-    "UNSPECIFIED_MAX_DEPTH_M",
+    "DOMAIN_PROMPTS",
     "LATENT_SCALE",
     "PROCESSING_RES",
-    "DECODER_NAMES",
-    "processing_size",
-    "resize_rgb",
+    "UNSPECIFIED_MAX_DEPTH_M",
+    "DMDepth",
     "depth_camera_image",
-    "range_map",
     "domain_scale",
-    "resize_back",
     "load_depth_decoder",
+    "processing_size",
+    "range_map",
+    "resize_back",
+    "resize_rgb",
 ]
 
 #: Domain -> text prompt of the depth UNet ("none": the empty prompt).
@@ -186,7 +187,7 @@ def _decoder_allow_list(decoder: Any) -> list[type]:
     return sorted(classes, key=lambda c: f"{c.__module__}.{c.__qualname__}")
 
 
-def _read_pickled_decoder(path: Path, decoder: Any) -> "dict[str, torch.Tensor]":
+def _read_pickled_decoder(path: Path, decoder: Any) -> dict[str, torch.Tensor]:
     """State dict of a legacy pickled decoder module, unpickled with weights_only=True and only the
     classes of a diffusers Decoder allowed (plain state dicts load without any allowed class)."""
     import torch
@@ -264,14 +265,14 @@ class DMDepth:
         cls,
         root: str | Path | None,
         base: str | Path | None = None,
-        device: "str | torch.device" = "cpu",
-        dtype: "str | torch.dtype | None" = None,
+        device: str | torch.device = "cpu",
+        dtype: str | torch.dtype | None = None,
         allow_pickled_decoder: bool = False,
         ranges: AngleRanges = DEFAULT_RANGES,
         attention_slicing: bool = False,
         vae_tiling: bool = False,
         max_side: int = PROCESSING_RES,
-    ) -> "DMDepth":
+    ) -> DMDepth:
         """Load from a local DM-Calib folder (`root`, or $DMCALIB_WEIGHTS) and a local SD 2.1 base
         (`base`, or $DMCALIB_BASE). max_side: long side of the processing resolution (768, the
         reference's --processing_res; the released model is trained at 768). Raises CheckpointError
@@ -309,7 +310,7 @@ class DMDepth:
         rgb_n, camera, _ = depth_camera_image(intrinsics, small, self.ranges)
         return _Prepared((W, H), rgb_n, camera, intrinsics)
 
-    def text_embedding(self, domain: str) -> "torch.Tensor":
+    def text_embedding(self, domain: str) -> torch.Tensor:
         """[1, n, D] embedding of the domain prompt (cached)."""
         if domain not in DOMAIN_PROMPTS:
             raise ValueError(f"unknown depth domain {domain!r}; use one of {', '.join(DOMAIN_PROMPTS)}")
@@ -318,14 +319,14 @@ class DMDepth:
             self._prompts[domain] = emb.to(device=self.device, dtype=self._dtype())
         return self._prompts[domain]
 
-    def _dtype(self) -> "torch.dtype":
+    def _dtype(self) -> torch.dtype:
         return torch_dtype(self.dtype)
 
-    def encode_latent(self, images: "torch.Tensor") -> "torch.Tensor":
+    def encode_latent(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, h, w) in [-1, 1] -> VAE encoder + quant_conv mean × 0.18215."""
         return self.vae.encode(images).latent_dist.mean * LATENT_SCALE
 
-    def decode_raw(self, latent: "torch.Tensor") -> "torch.Tensor":
+    def decode_raw(self, latent: torch.Tensor) -> torch.Tensor:
         """UNet output latent -> x: post_quant_conv + decoder, mean over the output channels, (B, h', w')."""
         return self.vae.decode(latent / LATENT_SCALE).sample.mean(dim=1)
 

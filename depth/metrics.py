@@ -20,12 +20,12 @@ sums the pixel counts.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Sequence
 
 import numpy as np
 
-__all__ = ["DepthMetrics", "METRIC_KEYS", "ALIGNMENTS", "depth_metrics", "evaluation_mask", "aggregate"]
+__all__ = ["ALIGNMENTS", "METRIC_KEYS", "DepthMetrics", "aggregate", "depth_metrics", "evaluation_mask"]
 
 METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3", "silog")
 ALIGNMENTS = ("metric", "scale")

@@ -25,9 +25,10 @@ import json
 import logging
 import sys
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -233,8 +234,8 @@ def bench(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[str]]:
             rows += ds_rows
             cap = f"depth ≤ {max_depth:g} m" if max_depth else "no depth cap"
             coverage = 100.0 * ds_rows[-1]["pixels"] / max(gt_pixels, 1)
-            parts = [f"{ds.name} / {label}: {len(pred.depths)}/{len(ds.views)} views, {cap}, "
-                     f"{coverage:.1f} % of the valid ground-truth pixels evaluated"]
+            parts = [(f"{ds.name} / {label}: {len(pred.depths)}/{len(ds.views)} views, {cap}, "
+                      f"{coverage:.1f} % of the valid ground-truth pixels evaluated")]
             if pred.note:
                 parts.append(pred.note)
             if pred.missing:

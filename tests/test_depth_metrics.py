@@ -5,7 +5,13 @@ import math
 import numpy as np
 import pytest
 
-from depth.metrics import METRIC_KEYS, DepthMetrics, aggregate, depth_metrics, evaluation_mask
+from depth.metrics import (
+    METRIC_KEYS,
+    DepthMetrics,
+    aggregate,
+    depth_metrics,
+    evaluation_mask,
+)
 
 
 def test_hand_computed_metric_values():

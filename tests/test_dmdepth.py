@@ -9,11 +9,16 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 pytest.importorskip("transformers")
 
-from calib.camera import Intrinsics  # noqa: E402
-from calib.sd_components import CheckpointError  # noqa: E402
-from depth import dmdepth  # noqa: E402
-from depth.dmdepth import DMDepth, depth_camera_image, domain_scale, processing_size, range_map  # noqa: E402
-from tests import dm_tiny  # noqa: E402
+from calib.camera import Intrinsics
+from calib.sd_components import CheckpointError
+from depth.dmdepth import (
+    DMDepth,
+    depth_camera_image,
+    domain_scale,
+    processing_size,
+    range_map,
+)
+from tests import dm_tiny
 
 
 def write_depth_root(root, subfolder="depth", prefix=True, decoder="safetensors", decoder_seed=7, unet=None):
@@ -251,5 +256,6 @@ def test_depth_estimate_dispatches(model, tmp_path, base):
         depth.estimate(img, K, source="dmcalib", weights=_empty(tmp_path), base=base)
     root, _ = write_depth_root(tmp_path / "w")
     api._MODEL_CACHE.clear()
-    r1 = depth.estimate(img, K, weights=root, base=base, domain="indoor")
+    r1 = depth.estimate(img, K, weights=root, base=base, domain="indoor", processing_res=64)
     assert r1.depth.shape == (36, 48) and len(api._MODEL_CACHE) == 1
+    assert r1.info["processing_size"] == [64, 48]
