@@ -1,6 +1,7 @@
 """DM-Calib calibration: sampler math with an oracle UNet, exact K through a pass-through VAE,
 reproducibility, batching, loading (tiny models the tests build)."""
 
+# ruff: noqa: E402  (imports follow the importorskip guards)
 from __future__ import annotations
 
 import math

@@ -1,4 +1,5 @@
 """Finding, checking and safely loading the Stable Diffusion 2.1 / DM-Calib parts (tiny models)."""
+# ruff: noqa: E402  (imports follow the importorskip guards)
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
 """DM-Calib fine-tuning: conv_in widening, exact augmentation geometry, datasets, a short training run."""
+# ruff: noqa: E402  (imports follow the importorskip guards)
 
 from __future__ import annotations
 
