@@ -234,8 +234,9 @@ def bench(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[str]]:
             rows += ds_rows
             cap = f"depth ≤ {max_depth:g} m" if max_depth else "no depth cap"
             coverage = 100.0 * ds_rows[-1]["pixels"] / max(gt_pixels, 1)
-            parts = [(f"{ds.name} / {label}: {len(pred.depths)}/{len(ds.views)} views, {cap}, "
-                      f"{coverage:.1f} % of the valid ground-truth pixels evaluated")]
+            parts = [f"{ds.name} / {label}: {len(pred.depths)}/{len(ds.views)} views, {cap}, "
+                     + (f"{coverage:.1f}" if coverage >= 1 or coverage == 0 else f"{coverage:.2g}")
+                     + " % of the valid ground-truth pixels evaluated"]
             if pred.note:
                 parts.append(pred.note)
             if pred.missing:
