@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from calib.camera import Intrinsics
+from calib.camera import Intrinsics  # noqa: E402
 
 
 def _sync(device: Any) -> None:

@@ -198,9 +198,8 @@ def _write_outputs(out: Path, points, colors, summary: dict, mesh) -> dict[str, 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     setup_logging(args.quiet)
-    from calib.image_io import read_image
-
     import depth as depth_pkg
+    from calib.image_io import read_image
 
     out = args.output or Path(f"{args.image.stem}_cloud.ply")
     if out.suffix.lower() != ".ply":

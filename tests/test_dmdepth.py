@@ -9,16 +9,16 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 pytest.importorskip("transformers")
 
-from calib.camera import Intrinsics
-from calib.sd_components import CheckpointError
-from depth.dmdepth import (
+from calib.camera import Intrinsics  # noqa: E402
+from calib.sd_components import CheckpointError  # noqa: E402
+from depth.dmdepth import (  # noqa: E402
     DMDepth,
     depth_camera_image,
     domain_scale,
     processing_size,
     range_map,
 )
-from tests import dm_tiny
+from tests import dm_tiny  # noqa: E402
 
 
 def write_depth_root(root, subfolder="depth", prefix=True, decoder="safetensors", decoder_seed=7, unet=None):
