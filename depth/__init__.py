@@ -1,11 +1,12 @@
 """Metric depth per image: read a depth map given by the user, or (with weights) the
-DM-Calib one-step diffusion depth model. Entry point: `depth.estimate(image, intrinsics, ...)`."""
+DM-Calib one-step diffusion depth model (`depth.DMDepth`). Entry point:
+`depth.estimate(image, intrinsics, source="dmcalib" | FILE, ...)`; metrics in `depth.metrics`."""
 
 from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["estimate", "DepthResult"]
+__all__ = ["estimate", "DepthResult", "DMDepth"]
 
 
 def estimate(image, intrinsics, **options: Any):
@@ -20,4 +21,8 @@ def __getattr__(name: str):
         from depth.api import DepthResult
 
         return DepthResult
+    if name == "DMDepth":
+        from depth.dmdepth import DMDepth
+
+        return DMDepth
     raise AttributeError(name)
