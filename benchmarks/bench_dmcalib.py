@@ -196,10 +196,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _depth_rows(weights, base, args, tiny: bool, size: tuple[int, int]) -> list[dict[str, Any]]:
-    """Depth timing through helper 11b's benchmarks/depth_timing.py, when it and a depth model exist."""
+    """Depth timing through benchmarks/depth_timing.py, when it and a depth model exist."""
     try:
         from benchmarks.depth_timing import bench_depth_timing
-
         from depth.dmdepth import DMDepth
     except ImportError:
         return []

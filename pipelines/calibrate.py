@@ -39,6 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device of the learned calibrator (cpu, cuda)")
     p.add_argument("--steps", type=int, default=20, help="DM-Calib denoising steps")
     p.add_argument("--ensemble", type=int, default=3, help="DM-Calib ensemble size")
+    p.add_argument("--dtype", choices=("float32", "float16", "bfloat16"), default="float32",
+                   help="DM-Calib precision on CUDA (default float32)")
+    p.add_argument("--attention-slicing", action="store_true", help="DM-Calib: sliced attention (less GPU memory)")
+    p.add_argument("--vae-tiling", action="store_true", help="DM-Calib: tiled VAE decoding (less GPU memory)")
     p.add_argument("--pattern-size", default="9x6", help="chessboard inner corners COLSxROWS (method pattern)")
     p.add_argument("--board", choices=("chessboard", "charuco"), default="chessboard", help="pattern type (method pattern)")
     p.add_argument("--charuco-squares", default="7x5", help="ChArUco squares COLSxROWS (--board charuco)")
@@ -131,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
         charuco=charuco,
         prior_hfov_deg=args.prior_hfov,
         **({} if args.dmcalib_weights is None and args.method != "dmcalib" else
-           {"dmcalib_base": args.dmcalib_base, "device": args.device, "steps": args.steps, "ensemble": args.ensemble}),
+           {"dmcalib_base": args.dmcalib_base, "device": args.device, "steps": args.steps, "ensemble": args.ensemble,
+            "dtype": args.dtype, "attention_slicing": args.attention_slicing, "vae_tiling": args.vae_tiling}),
     )
     if args.json:
         import json

@@ -82,6 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-image metric depth <stem>.npy for --pointmaps depth")
     p.add_argument("--depth", dest="depth_source", default=None, metavar="SOURCE",
                    help="--pointmaps depth from a learned model: 'dmcalib' (needs --weights, --base)")
+    p.add_argument("--depth-domain", choices=("indoor", "outdoor", "object"), default="outdoor",
+                   help="depth range of --depth dmcalib: indoor 50 m, outdoor 150 m, object 10 m (default outdoor)")
     p.add_argument("--weights", "--dmcalib-weights", dest="dmcalib_weights", type=Path, default=None,
                    help="DM-Calib checkpoint folder (calibration in the auto chain; depth with --depth dmcalib)")
     p.add_argument("--base", dest="dmcalib_base", type=Path, default=None,
@@ -124,7 +126,7 @@ def options_from_args(args: argparse.Namespace) -> ReconOptions:
         refine=not args.no_refine, align_iters=args.align_iters, device=args.device,
         torch_threads=args.threads or None, progress=not args.quiet, seed=args.seed,
         dust3r_weights=args.dust3r_weights, dmcalib_weights=args.dmcalib_weights, dmcalib_base=args.dmcalib_base,
-        depth_source=args.depth_source, dtype=args.dtype,
+        depth_source=args.depth_source, depth_domain=args.depth_domain, dtype=args.dtype,
     )
 
 

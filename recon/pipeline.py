@@ -72,6 +72,7 @@ class ReconOptions:
     dmcalib_weights: Path | None = None  # DM-Calib checkpoints (calibration; depth with depth_source="dmcalib")
     dmcalib_base: Path | None = None  # the Stable Diffusion 2.1 base folder DM-Calib needs
     depth_source: str | None = None  # --pointmaps depth: "dmcalib" or None (depth_dir gives files)
+    depth_domain: str = "outdoor"  # DM-Calib depth range: indoor (50 m), outdoor (150 m), object (10 m)
     dtype: str = "float32"  # learned modules on CUDA: float16 / bfloat16
 
     def to_json(self) -> dict[str, Any]:
@@ -82,7 +83,7 @@ class ReconOptions:
 
 #: options of the learned modules and their defaults (left out of the report when unset)
 _LEARNED_OPTIONS = {"dust3r_weights": None, "dmcalib_weights": None, "dmcalib_base": None, "depth_source": None,
-                    "dtype": "float32"}
+                    "depth_domain": "outdoor", "dtype": "float32"}
 
 
 @dataclass
@@ -392,7 +393,7 @@ def estimate_depths(views: list[InputView], opts: ReconOptions) -> None:
 
     for v in views:
         res = depth.estimate(v.rgb, v.intrinsics, source=opts.depth_source, weights=opts.dmcalib_weights,
-                             base=opts.dmcalib_base, device=opts.device, dtype=opts.dtype)
+                             base=opts.dmcalib_base, device=opts.device, dtype=opts.dtype, domain=opts.depth_domain)
         d = np.asarray(res.depth, np.float32)
         v.depth = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
 

@@ -83,7 +83,7 @@ def test_exif_before_geometry(shared_datasets):
 def test_errors():
     with pytest.raises(CalibrationError, match="unknown calibration method"):
         calibrate([np.zeros((8, 8))], method="magic")
-    with pytest.raises(CalibrationError, match="not available"):
+    with pytest.raises(CalibrationError, match="DM-Calib weights folder does not exist.*juneyoung9/DM-Calib"):
         calibrate([np.zeros((8, 8))], dmcalib_weights="/nonexistent")
     with pytest.raises(CalibrationError, match="no images"):
         calibrate([])
@@ -163,3 +163,45 @@ def test_vanishing_points_confirm_a_low_confidence_multiview_focal(monkeypatch):
     assert r0.source == "multiview" and r0.intrinsics == cams[0]
     assert r0.confidence == pytest.approx(MIN_MULTIVIEW_CONFIDENCE)
     assert r1.source == "vanishing" and r1.intrinsics.fx == 1500.0
+
+
+def test_learned_estimate_in_the_auto_chain(monkeypatch):
+    """With DM-Calib weights configured: a single image takes the learned estimate; with several
+    images it starts the multi-view bundle adjustment (passed as `initial`), both candidates are
+    recorded, and per image the more confident of the two is taken."""
+    pytest.importorskip("diffusers")
+    import calib.dmcalib as dm_mod
+    import calib.multiview as mv_mod
+    import calib.vanishing as vp_mod
+    from calib.multiview import MultiViewResult
+    from calib.registry import Estimate
+
+    learned = [Intrinsics.centred(1010.0, 640, 480), Intrinsics.centred(1480.0, 640, 480)]
+    geometric = [Intrinsics.centred(1000.0, 640, 480), Intrinsics.centred(1500.0, 640, 480)]
+    seen = {}
+
+    def fake_dmcalib(request):
+        seen["options"] = request.options
+        return [Estimate(cam, conf) for cam, conf in zip(learned[: len(request)], (0.6, 0.6))]
+
+    def fake_multiview(inputs, options=None, known=None, initial=None):
+        seen["initial"] = initial
+        return MultiViewResult(intrinsics=list(geometric), confidence=[0.9, 0.3], principal_point_estimated=[False] * 2,
+                               focal_sigma_rel=[0.01, 0.05], pp_sigma_px=[math.inf] * 2, pair_focals=[[], []],
+                               unconstrained={}, cam_from_world=[np.eye(4)] * 2)
+
+    class NoVP:
+        intrinsics, confidence, n_orthogonal, principal_point_estimated = None, 0.0, 0, False
+
+    monkeypatch.setattr(dm_mod, "estimate_dmcalib", fake_dmcalib)
+    monkeypatch.setattr(mv_mod, "calibrate_multiview", fake_multiview)
+    monkeypatch.setattr(vp_mod, "calibrate_vanishing", lambda *a, **k: NoVP())
+    [single] = calibrate([np.zeros((480, 640, 3))], dmcalib_weights="/weights", dmcalib_base="/base")
+    assert single.source == "dmcalib" and single.intrinsics == learned[0] and single.confidence == 0.6
+    assert seen["options"]["dmcalib_weights"] == "/weights" and seen["options"]["dmcalib_base"] == "/base"
+    r0, r1 = calibrate([np.zeros((480, 640, 3)), np.zeros((480, 640, 3))], dmcalib_weights="/weights")
+    assert seen["initial"] == {0: learned[0], 1: learned[1]}
+    assert (r0.source, r0.intrinsics) == ("multiview", geometric[0])  # 0.9 > 0.6
+    assert (r1.source, r1.intrinsics) == ("dmcalib", learned[1])  # 0.6 > 0.3
+    for r in (r0, r1):
+        assert {"dmcalib", "multiview", "prior"} <= set(r.candidates)
