@@ -139,10 +139,12 @@ class PointmapSet:
     method: str = "stereo"
     timings: dict[str, float] = field(default_factory=dict)
     sparse_only: list[tuple[int, int]] = field(default_factory=list)
+    info: dict[str, Any] = field(default_factory=dict)  # generator details, e.g. the dust3r checkpoint
 
     def to_json(self) -> dict[str, Any]:
         return {
             "method": self.method,
+            "info": self.info,
             "sparse_only": [f"{i}_{j}" for i, j in self.sparse_only],
             "pairs": [
                 {"i": p.i, "j": p.j, "valid_i": float(p.valid_i.mean()), "valid_j": float(p.valid_j.mean()),
@@ -457,6 +459,52 @@ def compute_features(views: Sequence[ViewInput], opts: StereoOptions, progress: 
             for v in tqdm(views, desc="features", disable=not progress, leave=False)]
 
 
+@dataclass
+class SparseFrontEnd:
+    """Features per view, the unordered pairs (a, b), a < b in first-seen order, their verified
+    two-view geometries and (optionally) the raw ratio-test matches."""
+
+    features: list[Features]
+    unordered: list[tuple[int, int]]
+    geometries: dict[tuple[int, int], TwoViewGeometry]
+    raw_matches: dict[tuple[int, int], np.ndarray]
+    timings: dict[str, float]
+
+
+def sparse_front_end(
+    views: Sequence[ViewInput], pairs: Sequence[tuple[int, int]], opts: StereoOptions,
+    features: list[Features] | None = None, progress: bool = False, min_tri_angle_deg: float | None = None,
+    keep_raw_matches: bool = False,
+) -> SparseFrontEnd:
+    """Phase 1 of every generator: features (unless given), matching and calibrated two-view
+    geometry for each unordered pair of `pairs` (working-resolution pixels). The geometries feed
+    the bundle-adjustment refinement whatever made the dense pointmaps."""
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    feats = features if features is not None else compute_features(views, opts, progress)
+    timings = {"features_s": time.perf_counter() - t0}
+    unordered: list[tuple[int, int]] = []
+    for i, j in pairs:
+        key = (min(i, j), max(i, j))
+        if i != j and key not in unordered:
+            unordered.append(key)
+    tri = opts.min_tri_angle_deg if min_tri_angle_deg is None else min_tri_angle_deg
+    geometries: dict[tuple[int, int], TwoViewGeometry] = {}
+    raw_matches: dict[tuple[int, int], np.ndarray] = {}
+    t0 = time.perf_counter()
+    for a, b in tqdm(unordered, desc="matching", disable=not progress, leave=False):
+        m = match_features(feats[a], feats[b], ratio=opts.ratio)
+        geometries[(a, b)] = estimate_two_view(
+            feats[a], feats[b], views[a].intrinsics, views[b].intrinsics, m,
+            max_error_px=opts.ransac_max_error_px, min_inliers=opts.min_inliers, min_tri_angle_deg=tri,
+        )
+        if keep_raw_matches:
+            raw_matches[(a, b)] = m
+    timings["matching_geometry_s"] = time.perf_counter() - t0
+    return SparseFrontEnd(list(feats), unordered, geometries, raw_matches, timings)
+
+
 def compute_pointmaps(
     views: Sequence[ViewInput],
     pairs: Sequence[tuple[int, int]],
@@ -485,33 +533,14 @@ def compute_pointmaps(
         if missing:
             raise ValueError(f"the depth generator needs a depth map for every view; missing: {', '.join(missing)}")
     opts = options or StereoOptions()
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    feats = features if features is not None else compute_features(views, opts, progress)
-    timings["features_s"] = time.perf_counter() - t0
-
-    unordered: list[tuple[int, int]] = []
-    for i, j in pairs:
-        key = (min(i, j), max(i, j))
-        if i != j and key not in unordered:
-            unordered.append(key)
-    geometries: dict[tuple[int, int], TwoViewGeometry] = {}
-    raw_matches: dict[tuple[int, int], np.ndarray] = {}
+    front = sparse_front_end(views, pairs, opts, features, progress,
+                             min_tri_angle_deg=opts.min_tri_angle_deg if method == "stereo" else 0.0,
+                             keep_raw_matches=method == "depth")
+    feats, unordered, geometries, raw_matches = front.features, front.unordered, front.geometries, front.raw_matches
+    timings: dict[str, float] = dict(front.timings)
     dropped: dict[str, str] = {}
     results: dict[tuple[int, int], PairPrediction] = {}
-    t_match = t_dense = 0.0
-    # phase 1: matching and calibrated two-view geometry for every listed pair
-    for a, b in tqdm(unordered, desc="matching", disable=not progress, leave=False):
-        ta = time.perf_counter()
-        m = match_features(feats[a], feats[b], ratio=opts.ratio)
-        geometries[(a, b)] = estimate_two_view(
-            feats[a], feats[b], views[a].intrinsics, views[b].intrinsics, m,
-            max_error_px=opts.ransac_max_error_px, min_inliers=opts.min_inliers,
-            min_tri_angle_deg=opts.min_tri_angle_deg if method == "stereo" else 0.0,
-        )
-        if method == "depth":
-            raw_matches[(a, b)] = m
-        t_match += time.perf_counter() - ta
+    t_dense = 0.0
     # phase 2: pointmaps for the selected pairs
     dense = unordered
     sparse_only: list[tuple[int, int]] = []
@@ -536,7 +565,6 @@ def compute_pointmaps(
         finally:
             t_dense += time.perf_counter() - tb
         results[(a, b)] = pred
-    timings["matching_geometry_s"] = t_match
     timings["dense_s"] = t_dense
 
     out: list[PairPrediction] = []
