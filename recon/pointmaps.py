@@ -17,7 +17,8 @@ Generators (`compute_pointmaps(method=...)`):
   triangulated inlier matches (`info["generator"] == "stereo-sparse"`).
 - ``depth``: per-view metric depth lifted with the view's intrinsics; the relative pose from the
   matched keypoints' 3D points by robust (RANSAC) rigid Procrustes; `metric=True`.
-- ``dust3r``: not available yet (its own issue); raises NotImplementedError.
+- ``dust3r``: the DUSt3R network (`recon.pointmaps_dust3r.dust3r_pointmaps`, registered in
+  recon.generators; it needs a checkpoint, so `compute_pointmaps(method="dust3r")` refers there).
 
 Confidence: 0 at invalid pixels, in [1, 10] at valid ones, like DUSt3R's (>= 1, so the aligner's
 log weighting gives 0..2.3). Stereo: conf = 1 + 9 * c_lr * c_tex, with c_lr = exp(-(Δd)^2 / 0.5)
@@ -527,7 +528,8 @@ def compute_pointmaps(
     if method not in METHODS:
         raise ValueError(f"unknown pointmap method {method!r}; choose one of {', '.join(METHODS)}")
     if method == "dust3r":
-        raise NotImplementedError("the dust3r pointmap generator is not available yet; use --pointmaps stereo")
+        raise ValueError("the dust3r generator needs a checkpoint: call recon.pointmaps_dust3r.dust3r_pointmaps("
+                         "..., weights=FILE) (run_sparse_recon --pointmaps dust3r --dust3r-weights FILE)")
     if method == "depth":
         missing = [v.name for v in views if v.depth is None]
         if missing:

@@ -150,7 +150,7 @@ def test_forward_motion_falls_back_to_sparse_points():
 
 def test_unknown_and_unavailable_methods(scene3):
     views = scene3[2]
-    with pytest.raises(NotImplementedError, match="not available yet"):
+    with pytest.raises(ValueError, match="dust3r generator needs a checkpoint.*dust3r_pointmaps"):
         compute_pointmaps(views, [(0, 1)], method="dust3r")
     with pytest.raises(ValueError, match="unknown pointmap method"):
         compute_pointmaps(views, [(0, 1)], method="magic")

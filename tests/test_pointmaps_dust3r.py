@@ -149,3 +149,52 @@ def test_options_and_errors(tiny_checkpoint, toy_views):
         dust3r_pointmaps(toy_views, pairs, weights=tiny_checkpoint, dtype="int8")
     with pytest.raises(FileNotFoundError, match="download"):
         dust3r_pointmaps(toy_views, pairs, weights=Path("/nonexistent/dust3r.pth"))
+
+
+def _toy_scene(tmp_path: Path, n: int = 4) -> tuple[Path, dict[str, Intrinsics]]:
+    import shutil
+
+    gt = json.loads((TOY / "gt" / "cameras.json").read_text())
+    names = sorted(gt["images"])[:n]
+    scene = tmp_path / "scene"
+    (scene / "images").mkdir(parents=True)
+    for name in names:
+        shutil.copy(TOY / "images" / name, scene / "images" / name)
+    known = {name: Intrinsics.from_dict(gt["images"][name]["intrinsics"]) for name in names}
+    (scene / "intrinsics.json").write_text(json.dumps({k: v.to_dict() for k, v in known.items()}))
+    return scene, known
+
+
+@pytest.mark.slow  # ~10-15 s on the shared 2-core machine (alignment + refinement of random-weight pointmaps)
+def test_pipeline_reconstruct_with_the_dust3r_generator(tiny_checkpoint, toy_views, tmp_path):
+    from recon.pipeline import ReconOptions, reconstruct
+
+    scene, known = _toy_scene(tmp_path)
+    paths = sorted((scene / "images").iterdir())
+    opts = ReconOptions(pointmaps="dust3r", dust3r_weights=tiny_checkpoint, mesh="none", progress=False,
+                        align_side=128)
+    rec = reconstruct(paths, intrinsics=known, options=opts)
+    assert rec.pointmaps.method == "dust3r" and rec.pointmaps.info["checkpoint"] == str(tiny_checkpoint)
+    assert len(rec.recon_idx) == 4 and not rec.skipped
+    assert all(p.info["generator"] == "dust3r" for p in rec.pointmaps.pairs)
+    for k, name in zip(rec.recon_idx, rec.names):
+        cam = rec.views[k].intrinsics
+        assert (cam.fx, cam.cx, cam.cy) == (known[name].fx, known[name].cx, known[name].cy)  # fixed
+    assert all(np.isfinite(T).all() for T in rec.cam_to_world)
+
+
+@pytest.mark.slow
+def test_run_sparse_recon_command_with_dust3r_writes_every_output(tiny_checkpoint, toy_views, tmp_path):
+    from pipelines import run_sparse_recon
+
+    scene, _ = _toy_scene(tmp_path)
+    out = tmp_path / "out"
+    rc = run_sparse_recon.main([str(scene), "-o", str(out), "--pointmaps", "dust3r", "--dust3r-weights",
+                                str(tiny_checkpoint), "--mesh", "none", "--align-side", "128", "-q"])
+    assert rc == 0
+    for name in ("cameras.json", "report.json", "report.md", "points.ply", "scene.glb",
+                 "colmap/cameras.bin", "colmap/images.bin", "colmap/points3D.bin"):
+        assert (out / name).is_file(), name
+    assert len(list((out / "depth").glob("*.npy"))) == 4
+    report = (out / "report.json").read_text()
+    assert "dust3r" in report and "tiny_dpt.pth" in report
