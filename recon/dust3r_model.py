@@ -657,7 +657,12 @@ def _read_pth(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
 
     try:
         with torch.serialization.safe_globals([argparse.Namespace]):
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+            try:  # memory-mapped: the 2.3 GB released file is not copied into memory twice
+                ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            except RuntimeError as exc:
+                if "mmap" not in str(exc):
+                    raise
+                ckpt = torch.load(path, map_location="cpu", weights_only=True)  # legacy (non-zip) format
     except pickle.UnpicklingError as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CheckpointError(f"{path}: refused to unpickle (only tensors, plain containers and "

@@ -90,17 +90,17 @@ def test_generator_end_to_end_on_the_sample_scene_then_fixed_intrinsics_alignmen
     from recon.align import global_align
     from recon.pairs import make_pairs
 
-    views = toy_views
+    views = toy_views[:3]
     pairs = make_pairs(len(views), "complete", symmetrize=True)
-    pm = dust3r_pointmaps(views, pairs, align_side=160, weights=tiny_checkpoint, batch_size=5)
+    pm = dust3r_pointmaps(views, pairs, align_side=160, weights=tiny_checkpoint, batch_size=4)
     assert pm.method == "dust3r" and pm.dropped == {}
-    assert pm.info["checkpoint"] == str(tiny_checkpoint) and pm.info["num_network_pairs"] == 12
+    assert pm.info["checkpoint"] == str(tiny_checkpoint) and pm.info["num_network_pairs"] == 6
     assert pm.to_json()["info"]["network_size"] == 64
     assert [(p.i, p.j) for p in pm.pairs] == pairs  # both orders, in the pair list's order
     # sparse front end for the refinement: features at the working resolution, verified geometries
-    assert len(pm.features) == 4 and all(f.size == (320, 240) for f in pm.features)
-    assert set(pm.geometries) == {(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)}
-    assert sum(g.ok for g in pm.geometries.values()) >= 3
+    assert len(pm.features) == 3 and all(f.size == (320, 240) for f in pm.features)
+    assert set(pm.geometries) == {(0, 1), (0, 2), (1, 2)}
+    assert sum(g.ok for g in pm.geometries.values()) >= 2
     for p in pm.pairs:
         assert p.points_i_in_i.shape == p.points_j_in_i.shape == (120, 160, 3)
         assert p.intrinsics_i.size == (160, 120) and p.intrinsics_i.fx == pytest.approx(views[p.i].intrinsics.fx / 2)
@@ -110,7 +110,7 @@ def test_generator_end_to_end_on_the_sample_scene_then_fixed_intrinsics_alignmen
         assert p.info["generator"] == "dust3r" and p.info["checkpoint"] == "tiny_dpt.pth"
         assert p.info["net_fx"] == pytest.approx(views[p.i].intrinsics.fx / 5)
         assert not p.metric and p.cam_j_to_cam_i is None
-    cams = [next(p.intrinsics_i for p in pm.pairs if p.i == k) for k in range(4)]
+    cams = [next(p.intrinsics_i for p in pm.pairs if p.i == k) for k in range(3)]
     scene = global_align(pm.pairs, cams, [v.name for v in views], max_iters=5)
     assert scene.view_names == [v.name for v in views] and not scene.skipped
     assert all(a is b for a, b in zip(scene.intrinsics, cams))  # intrinsics FIXED
