@@ -664,9 +664,11 @@ def _read_pth(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
                     raise
                 ckpt = torch.load(path, map_location="cpu", weights_only=True)  # legacy (non-zip) format
     except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        # torch's message advises weights_only=False; keep only what it found
+        found = [ln.strip() for ln in str(exc).splitlines() if "Unsupported" in ln or "unsupported" in ln]
+        detail = found[0] if found else "not a torch checkpoint of tensors"
         raise CheckpointError(f"{path}: refused to unpickle (only tensors, plain containers and "
-                              f"argparse.Namespace are allowed): {first}") from None
+                              f"argparse.Namespace are allowed): {detail}") from None
     except (RuntimeError, EOFError, OSError) as exc:
         raise CheckpointError(f"{path}: not a readable torch checkpoint ({exc})") from None
     if not isinstance(ckpt, dict) or "model" not in ckpt or "args" not in ckpt:
