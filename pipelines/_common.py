@@ -7,7 +7,9 @@ import functools
 import json
 import logging
 import os
+import re
 import shutil
+import socket
 import sys
 import tempfile
 from pathlib import Path
@@ -95,24 +97,70 @@ def write_json(path: str | Path, data: Any) -> Path:
     return path
 
 
+def _owner_tag() -> str:
+    """`<pid>-<host>` of this process, as carried by the names of its temporary output folders."""
+    host = re.sub(r"[^A-Za-z0-9.-]", "_", socket.gethostname()) or "host"
+    return f"{os.getpid()}-{host}"
+
+
+#: `.NAME.partial-<pid>-<host>-<random>` (a folder being written) and `.NAME.old-<pid>-<host>` (an
+#: output being replaced); mkdtemp's random part has no "-", so the host may contain one.
+_TEMP_DIR = re.compile(r"^\..+\.(?:partial-(?P<pid>\d+)-(?P<host>.+)-[a-z0-9_]+|old-(?P<opid>\d+)-(?P<ohost>.+))$")
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def clean_stale_partials(folder: str | Path) -> list[Path]:
+    """Remove the temporary output folders in `folder` left by dead processes of this host (a run
+    killed with `kill -9`); those of live processes and of other hosts are kept. Returns the removed."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    host = _owner_tag().split("-", 1)[1]
+    removed = []
+    for entry in folder.iterdir():
+        m = _TEMP_DIR.match(entry.name)
+        if m is None or not entry.is_dir():
+            continue
+        pid, owner = (m["pid"], m["host"]) if m["pid"] else (m["opid"], m["ohost"])
+        if owner != host or _process_alive(int(pid)):
+            continue
+        shutil.rmtree(entry, ignore_errors=True)
+        logger.info("removed %s (left by the dead process %s)", entry, pid)
+        removed.append(entry)
+    return removed
+
+
 @contextlib.contextmanager
 def atomic_output_dir(out: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary folder beside `out`; on success it replaces `out`, on failure it is removed.
 
-    An existing `out` is only replaced when `overwrite` is true.
+    An existing `out` is only replaced when `overwrite` is true. The temporary name carries this
+    process's PID and host, and stale temporary folders of dead processes beside `out` are removed
+    first (`clean_stale_partials`).
     """
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: output directory exists; pass --overwrite to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    clean_stale_partials(out.parent)
+    tag = _owner_tag()
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{tag}-", dir=out.parent))
     try:
         yield tmp
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     if out.exists():
-        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        old = out.with_name(f".{out.name}.old-{tag}")
         os.replace(out, old)
         os.replace(tmp, out)
         shutil.rmtree(old, ignore_errors=True)

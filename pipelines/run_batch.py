@@ -1,0 +1,392 @@
+"""`run_batch ROOT -o OUT [--job recon|calibrate] [--workers N] [--address ADDR] [--resume] [-- OPTIONS]`
+- many scenes (or a large photo collection) at once, on Ray (pipelines.batch).
+
+--job recon (default): every folder under ROOT laid out as a `run_sparse_recon` scene (images
+directly or in images/) is one task: `run_sparse_recon SCENE -o OUT/<scene> OPTIONS`, written
+atomically as by the single command. A scene that fails (bad input, no reconstruction) is recorded
+with its error and the batch goes on; a worker process that dies is retried (`--retries`).
+--job calibrate: the images of ROOT (directly or in images/) are cut into chunks of `--chunk`
+images, each chunk one `calib.calibrate` task (OPTIONS are `calibrate`'s: --method, --max-side, ...;
+multi-view self-calibration sees one chunk at a time); the merged result is OUT/intrinsics.json
+(the `calibrate` format), each chunk's is kept in OUT/chunks/ for --resume.
+--resume skips the work already complete: a scene whose OUT/<scene> holds cameras.json and
+report.json (both parseable JSON objects) and colmap/{cameras,images,points3D}.bin; a chunk whose
+OUT/chunks/chunk_NNNN.json lists exactly the chunk's images. Stale temporary folders of dead runs
+in OUT are removed first.
+Summary: OUT/batch.json and OUT/batch.md (per scene: registered views, intrinsics sources, errors
+against gt/ when present, time, the error of a failed one), rewritten as tasks finish.
+Exit status: 0 when every task succeeded, 1 when some failed (see the summary), 2 on bad usage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+from pipelines._common import UserError, clean_stale_partials, cli_entry, setup_logging, write_json
+from pipelines.batch import BatchRun, EngineOptions, Task, TaskResult, run_tasks
+
+logger = logging.getLogger("pipelines.run_batch")
+
+JOBS = ("recon", "calibrate")
+COLMAP_FILES = ("cameras.bin", "images.bin", "points3D.bin")
+#: run_sparse_recon options the batch sets itself
+RESERVED_RECON_OPTIONS = ("-o", "--out", "--overwrite")
+
+
+# ------------------------------------------------------------------------------------------
+# scenes and completeness
+# ------------------------------------------------------------------------------------------
+def _has_images(folder: Path) -> bool:
+    from calib.image_io import is_image_file
+
+    folder = folder / "images" if (folder / "images").is_dir() else folder
+    return any(p.is_file() and not p.name.startswith(".") and is_image_file(p) for p in folder.iterdir())
+
+
+def find_scenes(root: Path) -> tuple[list[Path], list[str]]:
+    """Scene folders under ROOT (sorted; images directly or in images/) and the names of the other
+    sub-folders (no images)."""
+    if not root.is_dir():
+        raise UserError(f"{root}: not a folder")
+    scenes, other = [], []
+    for sub in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        (scenes if _has_images(sub) else other).append(sub)
+    if not scenes:
+        hint = " (it holds images itself: run `run_sparse_recon` on it)" if _has_images(root) else ""
+        raise UserError(f"{root}: no scene folders (sub-folders with images){hint}")
+    return scenes, [p.name for p in other]
+
+
+def _json_object(path: Path) -> dict[str, Any] | None:
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def output_complete(out_dir: Path) -> bool:
+    """A finished run_sparse_recon output: cameras.json and report.json parse as JSON objects and
+    colmap/ holds non-empty cameras.bin, images.bin, points3D.bin."""
+    if _json_object(out_dir / "cameras.json") is None or _json_object(out_dir / "report.json") is None:
+        return False
+    return all((out_dir / "colmap" / f).is_file() and (out_dir / "colmap" / f).stat().st_size > 0
+               for f in COLMAP_FILES)
+
+
+def scene_summary(report: dict[str, Any]) -> dict[str, Any]:
+    """The batch-summary fields of one scene's report.json."""
+    images = report.get("images", {})
+    gt = report.get("ground_truth") or {}
+    poses = gt.get("poses") or {}
+    dist = gt.get("relative_distance") or {}
+    out = {
+        "num_images": report.get("num_images"),
+        "registered": report.get("num_reconstructed", len(images)),
+        "intrinsics_sources": dict(Counter(v.get("intrinsics_source", "?") for v in images.values())),
+        "skipped": len(report.get("skipped", {})),
+        "recon_seconds": (report.get("timings") or {}).get("total_s"),
+    }
+    if poses:
+        out["gt"] = {k: poses.get(k) for k in ("max_rel_rot_deg", "mean_rel_rot_deg", "max_centre_err_pct",
+                                               "mean_centre_err_pct")}
+        if dist:
+            out["gt"]["median_rel_dist_err"] = dist.get("median_rel_dist_err")
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# tasks (run inside the workers)
+# ------------------------------------------------------------------------------------------
+def recon_scene(scene_dir: str, out_dir: str, job_args: list[str], overwrite: bool) -> dict[str, Any]:
+    """`run_sparse_recon SCENE -o OUT JOB_ARGS` in this process -> the scene's summary fields."""
+    from pipelines.run_sparse_recon import build_parser, options_from_args, run
+
+    args = build_parser().parse_args([scene_dir, *job_args])
+    opts = options_from_args(args)
+    opts.progress = False
+    report = run(Path(scene_dir), Path(out_dir), opts, overwrite=overwrite)
+    return scene_summary(report)
+
+
+def _calibrate_call(paths: list[Path], job_args: list[str]):
+    """calib.calibrate with the `calibrate` command's options."""
+    from calib.auto import calibrate
+    from pipelines.calibrate import _grid, build_parser
+
+    args = build_parser().parse_args([*map(str, paths), *job_args])
+    charuco = None
+    if args.board == "charuco":
+        from calib.pattern import CharucoSpec
+
+        charuco = CharucoSpec(_grid(args.charuco_squares, "--charuco-squares"), 1.0, args.charuco_marker_ratio,
+                              args.charuco_dict)
+    return calibrate(paths, method=args.method, intrinsics_file=args.intrinsics, dmcalib_weights=args.dmcalib_weights,
+                     max_side=args.max_side, pattern_size=_grid(args.pattern_size, "--pattern-size"),
+                     charuco=charuco, prior_hfov_deg=args.prior_hfov)
+
+
+def calibrate_chunk(paths: list[str], job_args: list[str], out_file: str) -> dict[str, Any]:
+    """Calibrate one chunk of images -> {"images": {name: intrinsics + source + confidence},
+    "skipped": {name: reason}}; also written atomically to `out_file` (for --resume)."""
+    from calib.image_io import ImageReadError, open_image_file
+
+    readable, skipped = [], {}
+    for p in map(Path, paths):
+        try:
+            with open_image_file(p):
+                pass
+            readable.append(p)
+        except ImageReadError as exc:
+            skipped[p.name] = f"unreadable: {exc}"
+    images = {}
+    if readable:
+        for r in _calibrate_call(readable, job_args):
+            images[r.image] = dict(r.intrinsics.to_dict(), source=r.source, confidence=round(float(r.confidence), 4))
+    doc = {"inputs": [Path(p).name for p in paths], "images": images, "skipped": skipped}
+    write_json(out_file, doc)
+    return doc
+
+
+# ------------------------------------------------------------------------------------------
+# summary
+# ------------------------------------------------------------------------------------------
+def _fmt(x: Any, nd: int = 3) -> str:
+    return "-" if x is None else (f"{x:.{nd}f}" if isinstance(x, float) else str(x))
+
+
+def batch_markdown(doc: dict[str, Any]) -> str:
+    """batch.md: one row per task."""
+    eng = doc["engine"]
+    lines = [f"# Batch `{doc['job']}`: {doc['root']}", "",
+             f"{doc['totals']['done']} done, {doc['totals']['failed']} failed, {doc['totals']['resumed']} "
+             f"already complete (--resume), {doc['totals']['pending']} pending; engine {eng.get('engine', '-')}, "
+             f"{eng.get('slots', '-')} slots, Ray start-up {_fmt(eng.get('startup_s'), 1)} s, "
+             f"wall {_fmt(doc.get('wall_s'), 1)} s.", ""]
+    if doc["job"] == "recon":
+        lines += ["| scene | status | registered | intrinsics sources | max rel-rot (deg) | max centre err (%) "
+                  "| median rel. dist. err | time (s) | error |", "|---|---|---|---|---|---|---|---|---|"]
+        for r in doc["tasks"]:
+            gt = r.get("gt") or {}
+            src = ", ".join(f"{k} x{v}" for k, v in (r.get("intrinsics_sources") or {}).items()) or "-"
+            reg = f"{r['registered']}/{r['num_images']}" if r.get("registered") is not None else "-"
+            lines.append(f"| {r['name']} | {r['status']} | {reg} | {src} | {_fmt(gt.get('max_rel_rot_deg'))} | "
+                         f"{_fmt(gt.get('max_centre_err_pct'), 2)} | {_fmt(gt.get('median_rel_dist_err'), 4)} | "
+                         f"{_fmt(r.get('seconds'), 1)} | {r.get('error') or ''} |")
+    else:
+        lines += ["| chunk | status | images | calibrated | sources | skipped | time (s) | error |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for r in doc["tasks"]:
+            src = ", ".join(f"{k} x{v}" for k, v in (r.get("intrinsics_sources") or {}).items()) or "-"
+            lines.append(f"| {r['name']} | {r['status']} | {r.get('num_images', '-')} | {r.get('registered', '-')} | "
+                         f"{src} | {r.get('skipped', '-')} | {_fmt(r.get('seconds'), 1)} | {r.get('error') or ''} |")
+    return "\n".join(lines) + "\n"
+
+
+class Summary:
+    """batch.json / batch.md in OUT, rewritten (atomically) whenever a task finishes."""
+
+    def __init__(self, out: Path, root: Path, job: str, names: list[str], job_args: list[str],
+                 engine: EngineOptions, ignored: list[str]):
+        self.out = out
+        self.doc: dict[str, Any] = {
+            "root": str(root), "out": str(out), "job": job, "job_args": job_args, "ignored_folders": ignored,
+            "engine": {"options": engine.to_json()}, "wall_s": None,
+            "tasks": [{"name": n, "status": "pending"} for n in names],
+        }
+        self._index = {n: k for k, n in enumerate(names)}
+        self._t0 = time.perf_counter()
+
+    def set(self, name: str, **fields: Any) -> None:
+        self.doc["tasks"][self._index[name]].update(fields)
+
+    def record(self, res: TaskResult) -> None:
+        fields: dict[str, Any] = {"status": "done" if res.ok else "failed", "seconds": res.seconds,
+                                  "host": res.host, "pid": res.pid, "error": res.error or None}
+        if res.ok and isinstance(res.value, dict):
+            fields.update(res.value)
+        self.set(res.key, **fields)
+        self.write()
+
+    def finish(self, run: BatchRun) -> None:
+        self.doc["engine"].update(engine=run.engine, slots=run.slots, startup_s=run.startup_s)
+        self.write()
+
+    def write(self) -> None:
+        status = Counter(t["status"] for t in self.doc["tasks"])
+        self.doc["totals"] = {"tasks": len(self.doc["tasks"]), "done": status["done"], "failed": status["failed"],
+                              "resumed": status["complete"], "pending": status["pending"]}
+        self.doc["wall_s"] = time.perf_counter() - self._t0
+        write_json(self.out / "batch.json", self.doc)
+        tmp = self.out / ".batch.md.tmp"
+        tmp.write_text(batch_markdown(self.doc))
+        tmp.replace(self.out / "batch.md")
+
+
+# ------------------------------------------------------------------------------------------
+# jobs
+# ------------------------------------------------------------------------------------------
+def plan_recon(root: Path, out: Path, job_args: list[str], resume: bool, overwrite: bool
+               ) -> tuple[list[Task], dict[str, dict[str, Any]], list[str], list[str]]:
+    """(tasks to run, {scene: summary} of complete outputs skipped by --resume, all scene names,
+    ignored folder names)."""
+    bad = [a for a in job_args if a.split("=")[0] in RESERVED_RECON_OPTIONS]
+    if bad:
+        raise UserError(f"options after -- must not set {', '.join(bad)} (run_batch writes OUT/<scene> itself)")
+    from pipelines.run_sparse_recon import build_parser
+
+    try:  # check the options once here, not once per scene in the workers
+        build_parser().parse_args([str(root), *job_args])
+    except SystemExit:
+        raise UserError(f"bad run_sparse_recon options after --: {' '.join(job_args)}") from None
+    scenes, ignored = find_scenes(root)
+    tasks, complete = [], {}
+    for scene in scenes:
+        dst = out / scene.name
+        if dst.exists():
+            if resume and output_complete(dst):
+                complete[scene.name] = scene_summary(_json_object(dst / "report.json") or {})
+                continue
+            if not (resume or overwrite):
+                raise UserError(f"{dst}: output exists; pass --resume to skip complete scenes or --overwrite")
+        tasks.append(Task(scene.name, recon_scene, (str(scene), str(dst), list(job_args), True)))
+    return tasks, complete, [s.name for s in scenes], ignored
+
+
+def plan_calibrate(root: Path, out: Path, job_args: list[str], chunk: int, resume: bool
+                   ) -> tuple[list[Task], dict[str, dict[str, Any]], list[str]]:
+    """(chunk tasks to run, {chunk: result} already complete, all chunk names)."""
+    from calib.image_io import ImageReadError, list_images
+
+    try:
+        images = list_images(root)
+    except ImageReadError as exc:
+        raise UserError(str(exc)) from None
+    if not images:
+        raise UserError(f"{root}: no image files found")
+    names = [p.name for p in images]
+    if len(set(names)) != len(names):
+        raise UserError(f"{root}: two images share a file name")
+    from pipelines.calibrate import build_parser
+
+    try:
+        build_parser().parse_args([str(images[0]), *job_args])
+    except SystemExit:
+        raise UserError(f"bad calibrate options after --: {' '.join(job_args)}") from None
+    tasks, complete, chunk_names = [], {}, []
+    for k in range(0, len(images), chunk):
+        part = images[k:k + chunk]
+        name = f"chunk_{k // chunk:04d}"
+        chunk_names.append(name)
+        file = out / "chunks" / f"{name}.json"
+        done = _json_object(file) if resume else None
+        if done is not None and done.get("inputs") == [p.name for p in part]:
+            complete[name] = done
+            continue
+        tasks.append(Task(name, calibrate_chunk, ([str(p) for p in part], list(job_args), str(file))))
+    return tasks, complete, chunk_names
+
+
+def chunk_summary(doc: dict[str, Any]) -> dict[str, Any]:
+    return {"num_images": len(doc.get("inputs", [])), "registered": len(doc.get("images", {})),
+            "intrinsics_sources": dict(Counter(v.get("source", "?") for v in doc.get("images", {}).values())),
+            "skipped": len(doc.get("skipped", {}))}
+
+
+# ------------------------------------------------------------------------------------------
+# command line
+# ------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="run_batch", description=__doc__.split("\n")[0].strip("`"),
+                                epilog="Options after -- go to each job (run_sparse_recon's or calibrate's).")
+    p.add_argument("root", type=Path, help="folder of scene folders (--job recon) or of images (--job calibrate)")
+    p.add_argument("-o", "--out", type=Path, required=True, help="output folder")
+    p.add_argument("--job", choices=JOBS, default="recon")
+    p.add_argument("--workers", type=int, default=None,
+                   help="CPUs of the Ray instance started here (default: all; 1 = serial, no Ray)")
+    p.add_argument("--address", default=None,
+                   help="join an existing Ray cluster: auto or ray://HOST:PORT (default: start Ray here)")
+    p.add_argument("--resume", action="store_true", help="skip scenes / chunks whose output is complete")
+    p.add_argument("--overwrite", action="store_true", help="replace existing scene outputs")
+    p.add_argument("--retries", type=int, default=2, help="re-runs of a task whose worker process died (default 2)")
+    p.add_argument("--chunk", type=int, default=64, help="images per task with --job calibrate (default 64)")
+    p.add_argument("--object-store-mb", type=int, default=384, help="Ray object store of the local instance (MiB)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging, worker logs on this terminal")
+    return p
+
+
+def split_job_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    """argv before and after the first `--`."""
+    if "--" in argv:
+        k = argv.index("--")
+        return argv[:k], argv[k + 1:]
+    return argv, []
+
+
+@cli_entry
+def main(argv: list[str] | None = None) -> int:
+    import sys
+
+    own, job_args = split_job_args(list(sys.argv[1:] if argv is None else argv))
+    args = build_parser().parse_args(own)
+    setup_logging(quiet=args.quiet, verbose=args.verbose)
+    if args.workers is not None and args.workers < 1:
+        raise UserError("--workers must be >= 1")
+    if args.chunk < 1:
+        raise UserError("--chunk must be >= 1")
+    root, out = args.root.resolve(), args.out.resolve()
+    engine = EngineOptions(workers=args.workers, address=args.address, object_store_mb=args.object_store_mb,
+                           max_retries=args.retries, progress=not args.quiet, log_to_driver=args.verbose)
+    if args.job == "recon":
+        tasks, complete, names, ignored = plan_recon(root, out, job_args, args.resume, args.overwrite)
+        summarise = scene_summary
+    else:
+        tasks, complete, names = plan_calibrate(root, out, job_args, args.chunk, args.resume)
+        ignored, summarise = [], chunk_summary
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in clean_stale_partials(out):
+        logger.info("removed the stale partial output %s", stale.name)
+    summary = Summary(out, root, args.job, names, job_args, engine, ignored)
+    for name, doc in complete.items():
+        summary.set(name, status="complete", **(summarise(doc) if args.job == "calibrate" else doc))
+    summary.write()
+    if complete:
+        logger.info("--resume: %d of %d already complete", len(complete), len(names))
+
+    def on_result(res: TaskResult) -> None:
+        if res.ok and args.job == "calibrate":
+            res = TaskResult(res.key, True, chunk_summary(res.value), res.error, res.seconds, res.host, res.pid)
+        summary.record(res)
+
+    run = run_tasks(tasks, engine, desc=args.job, on_result=on_result)
+    summary.finish(run)
+    if args.job == "calibrate":
+        _merge_intrinsics(out, names)
+    failed = run.failed
+    for r in failed:
+        logger.warning("%s failed: %s", r.key, r.error)
+    if not args.quiet:
+        t = summary.doc["totals"]
+        print(f"{t['done']} done, {t['failed']} failed, {t['resumed']} already complete -> {out / 'batch.md'}")
+    return 1 if failed else 0
+
+
+def _merge_intrinsics(out: Path, chunk_names: list[str]) -> None:
+    merged: dict[str, Any] = {}
+    for name in chunk_names:
+        doc = _json_object(out / "chunks" / f"{name}.json")
+        if doc is not None:
+            merged.update(doc.get("images", {}))
+    write_json(out / "intrinsics.json", merged)
+    logger.info("wrote %s (%d images)", out / "intrinsics.json", len(merged))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
