@@ -1,0 +1,60 @@
+"""Helpers of tests/test_batch.py and tests/test_run_batch.py: task functions and a toy model that
+Ray workers import by module path, and one Ray session shared by the test modules."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+
+def square(x: int) -> int:
+    return x * x
+
+
+def fail(x: int) -> int:
+    raise ValueError(f"bad input {x}")
+
+
+def die_once(x: int, marker: str) -> dict:
+    """Kill this worker process on the first attempt (the marker file records its PID), then
+    return x * x and both PIDs."""
+    m = Path(marker)
+    if not m.exists():
+        m.write_text(str(os.getpid()))
+        os.kill(os.getpid(), 9)
+    return {"value": x * x, "first_pid": int(m.read_text()), "pid": os.getpid()}
+
+
+def always_die() -> None:
+    os.kill(os.getpid(), 9)
+
+
+class Scaler:
+    """A stand-in for a learned model: `from_pretrained(scale=..., device=...)`, batch in, batch out."""
+
+    def __init__(self, scale: float, device: str):
+        self.scale, self.device = scale, device
+        self.batch_sizes: list[int] = []
+
+    @classmethod
+    def from_pretrained(cls, scale: float, device: str = "cpu") -> "Scaler":
+        return cls(scale, device)
+
+    def __call__(self, batch: list[float]) -> list[tuple[float, int, str]]:
+        self.batch_sizes.append(len(batch))
+        return [(self.scale * x, len(batch), self.device) for x in batch]
+
+
+@pytest.fixture(scope="session")
+def ray_cpus():
+    """One in-process Ray instance with 2 CPUs for the batch tests (start-up takes a few seconds)."""
+    pytest.importorskip("ray")
+    import ray
+
+    from pipelines.batch import EngineOptions, start_ray
+
+    start_ray(EngineOptions(workers=2, object_store_mb=256))
+    yield 2
+    ray.shutdown()

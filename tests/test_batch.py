@@ -1,0 +1,84 @@
+"""pipelines.batch: results in task order, recorded failures, retried dead workers, bounded retries,
+the serial path, and model actors that batch their inputs."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipelines.batch import EngineOptions, ModelActorPool, Task, one_line, resolve_factory, run_tasks
+from tests import _batch_tasks as bt
+from tests._batch_tasks import ray_cpus  # noqa: F401 - fixture
+
+OPTS = EngineOptions(workers=2, progress=False)
+
+
+def test_results_in_order_and_failures_recorded(ray_cpus):  # noqa: F811
+    tasks = [Task(f"t{i}", bt.fail if i == 2 else bt.square, (i,)) for i in range(5)]
+    run = run_tasks(tasks, OPTS)
+    assert run.engine == "ray" and run.slots == 2
+    assert [r.key for r in run.results] == ["t0", "t1", "t2", "t3", "t4"]
+    assert [r.value for r in run.results] == [0, 1, None, 9, 16]
+    assert [r.ok for r in run.results] == [True, True, False, True, True]
+    assert run.results[2].error == "ValueError: bad input 2"
+    assert run.to_json()["done"] == 4 and run.to_json()["failed"] == 1
+
+
+def test_serial_path_gives_the_same_results():
+    tasks = [Task(f"t{i}", bt.fail if i == 2 else bt.square, (i,)) for i in range(5)]
+    run = run_tasks(tasks, EngineOptions(workers=1, progress=False))
+    assert run.engine == "serial" and run.startup_s == 0.0
+    assert [(r.ok, r.value, r.error) for r in run.results] == [
+        (True, 0, ""), (True, 1, ""), (False, None, "ValueError: bad input 2"), (True, 9, ""), (True, 16, "")]
+
+
+def test_a_killed_worker_is_retried(ray_cpus, tmp_path):  # noqa: F811
+    marker = tmp_path / "died"
+    seen = []
+    run = run_tasks([Task("dies", bt.die_once, (7, str(marker))), Task("fine", bt.square, (3,))], OPTS,
+                    on_result=seen.append)
+    dies = run.results[0]
+    assert dies.ok, dies.error
+    assert dies.value["value"] == 49
+    assert dies.value["first_pid"] != dies.value["pid"]  # the first worker is gone; another ran it again
+    assert run.results[1].value == 9
+    assert sorted(r.key for r in seen) == ["dies", "fine"]
+
+
+def test_retries_are_bounded(ray_cpus):  # noqa: F811
+    run = run_tasks([Task("always", bt.always_die), Task("fine", bt.square, (4,))],
+                    EngineOptions(workers=2, max_retries=1, progress=False))
+    assert not run.results[0].ok
+    assert run.results[0].error.startswith("worker lost after 1 retries")
+    assert run.results[1].ok and run.results[1].value == 16
+
+
+def test_duplicate_keys_are_refused():
+    with pytest.raises(ValueError, match="unique"):
+        run_tasks([Task("a", bt.square, (1,)), Task("a", bt.square, (2,))], EngineOptions(workers=1, progress=False))
+
+
+def test_model_actors_batch_their_inputs(ray_cpus):  # noqa: F811
+    items = [float(k) for k in range(10)]
+    with ModelActorPool("tests._batch_tasks:Scaler", {"scale": 2.0}, batch_size=4, options=OPTS,
+                        cpu_actors=2) as pool:
+        assert pool.num_actors == 2
+        info = pool.info()
+        out = pool.map(items)
+    assert [o[0] for o in out] == [2.0 * x for x in items]
+    assert [o[1] for o in out] == [4] * 8 + [2] * 2  # batches of 4, 4, 2
+    assert {o[2] for o in out} == {"cpu"}  # no GPU here: CPU actors, the model got device="cpu"
+    assert len({i["pid"] for i in info}) == 2 and all(i["device"] == "cpu" for i in info)
+
+
+def test_model_in_process_when_serial():
+    pool = ModelActorPool("tests._batch_tasks:Scaler", {"scale": -1.0, "device": "cpu"}, batch_size=3,
+                          options=EngineOptions(workers=1))
+    assert [o[:2] for o in pool.map([1.0, 2.0, 3.0, 4.0])] == [(-1.0, 3), (-2.0, 3), (-3.0, 3), (-4.0, 1)]
+    pool.close()
+
+
+def test_factory_and_messages():
+    assert resolve_factory("tests._batch_tasks:square") is bt.square
+    with pytest.raises(ValueError, match="module:Class"):
+        resolve_factory("no_colon")
+    assert one_line(RuntimeError("first\nsecond")) == "RuntimeError: first"
