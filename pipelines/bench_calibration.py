@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from pipelines._common import UserError, cli_entry, setup_logging, write_json
+from pipelines.bench_common import add_engine_arguments, engine_options
 
 logger = logging.getLogger("pipelines.bench_calibration")
 
@@ -119,6 +120,55 @@ def _summary(errors: list[dict[str, float] | None]) -> dict[str, Any]:
     return out
 
 
+def _variant_dataset(base, name: str, variant: str, views: int | None, zoom_views: int, max_side: int, seed: int,
+                     work: Path):
+    """The images of one (dataset, variant): the first views, or their zoomed copies under `work`."""
+    from pipelines.datasets import zoom_dataset
+
+    if variant == "original":
+        count = len(base.views) if views is None or name not in MULTIVIEW_SETS else min(views, len(base.views))
+        return base.subset(list(range(count)))
+    idx = list(range(min(zoom_views, len(base.views))))
+    return zoom_dataset(base, work / f"{name}-{variant}", mode=variant, seed=seed, views=idx, max_side=max_side)
+
+
+def _method_row(name: str, variant: str, method: str, ds, max_side: int) -> dict[str, Any]:
+    """Run one method on one image set -> its result row."""
+    paths = [Path(v.path) for v in ds.views]
+    gts = [v.intrinsics for v in ds.views]
+    logger.info("%s / %s / %s (%d images)", name, variant, method, len(paths))
+    t0 = time.perf_counter()
+    try:
+        estimates, info = run_method(method, paths, max_side)
+    except Exception as exc:  # noqa: BLE001 - one failing method must not stop the benchmark
+        logger.warning("%s / %s / %s failed: %s", name, variant, method, exc)
+        estimates, info = [None] * len(paths), {"error": str(exc)}
+    seconds = time.perf_counter() - t0
+    errors = _errors(estimates, gts)
+    return {
+        "dataset": name,
+        "variant": variant,
+        "method": method,
+        "images": [p.name for p in paths],
+        "estimates": [None if e is None else e.to_dict() for e in estimates],
+        "ground_truth": [g.to_dict() for g in gts],
+        "errors": errors,
+        "summary": _summary(errors),
+        "seconds_per_image": seconds / max(1, len(paths)),
+        "info": info,
+        "zoom": ds.info.get("zoom"),
+    }
+
+
+def _setting_row(name: str, variant: str, method: str, views: int | None, zoom_views: int, max_side: int,
+                 seed: int, work: Path) -> dict[str, Any]:
+    """One (dataset, variant, method) run on its own (a parallel task; its own zoomed copies in `work`)."""
+    from pipelines.datasets import load_dataset
+
+    ds = _variant_dataset(load_dataset(name), name, variant, views, zoom_views, max_side, seed, work)
+    return _method_row(name, variant, method, ds, max_side)
+
+
 def benchmark(
     datasets: list[str],
     variants: list[str],
@@ -128,10 +178,13 @@ def benchmark(
     max_side: int,
     seed: int,
     work: Path,
+    engine: Any = None,
 ) -> list[dict[str, Any]]:
-    from pipelines.datasets import load_dataset, zoom_dataset
+    """Every (dataset, variant, method) row; serially, or as pipelines.batch tasks with
+    `engine` (EngineOptions), the rows in the serial order."""
+    from pipelines.datasets import load_dataset
 
-    rows = []
+    rows, settings = [], []
     for name in datasets:
         try:
             base = load_dataset(name)
@@ -141,42 +194,23 @@ def benchmark(
         for variant in variants:
             if variant != "original" and name not in MULTIVIEW_SETS:
                 continue
-            if variant == "original":
-                count = len(base.views) if views is None or name not in MULTIVIEW_SETS else min(views, len(base.views))
-                ds = base.subset(list(range(count)))
-            else:
-                idx = list(range(min(zoom_views, len(base.views))))
-                ds = zoom_dataset(base, work / f"{name}-{variant}", mode=variant, seed=seed, views=idx, max_side=max_side)
-            paths = [Path(v.path) for v in ds.views]
-            gts = [v.intrinsics for v in ds.views]
-            for method in methods_for(name, variant):
-                if methods is not None and method not in methods:
-                    continue
-                logger.info("%s / %s / %s (%d images)", name, variant, method, len(paths))
-                t0 = time.perf_counter()
-                try:
-                    estimates, info = run_method(method, paths, max_side)
-                except Exception as exc:  # noqa: BLE001 - one failing method must not stop the benchmark
-                    logger.warning("%s / %s / %s failed: %s", name, variant, method, exc)
-                    estimates, info = [None] * len(paths), {"error": str(exc)}
-                seconds = time.perf_counter() - t0
-                errors = _errors(estimates, gts)
-                rows.append(
-                    {
-                        "dataset": name,
-                        "variant": variant,
-                        "method": method,
-                        "images": [p.name for p in paths],
-                        "estimates": [None if e is None else e.to_dict() for e in estimates],
-                        "ground_truth": [g.to_dict() for g in gts],
-                        "errors": errors,
-                        "summary": _summary(errors),
-                        "seconds_per_image": seconds / max(1, len(paths)),
-                        "info": info,
-                        "zoom": ds.info.get("zoom"),
-                    }
-                )
-    return rows
+            chosen = [m for m in methods_for(name, variant) if methods is None or m in methods]
+            if engine is not None:
+                settings += [(name, variant, m) for m in chosen]
+                continue
+            ds = _variant_dataset(base, name, variant, views, zoom_views, max_side, seed, work)
+            rows += [_method_row(name, variant, m, ds, max_side) for m in chosen]
+    if engine is None:
+        return rows
+    from pipelines.batch import Task, run_tasks
+
+    tasks = [Task(f"{n}/{v}/{m}", _setting_row, (n, v, m, views, zoom_views, max_side, seed, work / f"{n}-{v}-{m}"))
+             for n, v, m in settings]
+    run = run_tasks(tasks, engine, desc="bench_calibration")
+    for res in run.results:
+        if not res.ok:
+            raise UserError(f"{res.key}: {res.error}")
+    return [res.value for res in run.results]
 
 
 def markdown_table(rows: list[dict[str, Any]]) -> str:
@@ -212,6 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, help="write all results (per image) here")
     p.add_argument("--markdown", type=Path, help="also write the table here")
     p.add_argument("-q", "--quiet", action="store_true")
+    add_engine_arguments(p)
     return p
 
 
@@ -247,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(tempfile.mkdtemp(prefix="bench_calibration_"))
     try:
         t0 = time.perf_counter()
-        rows = benchmark(datasets, variants, methods, views, zoom_views, max_side, args.seed, work)
+        rows = benchmark(datasets, variants, methods, views, zoom_views, max_side, args.seed, work,
+                         engine=engine_options(args))
         elapsed = time.perf_counter() - t0
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -105,6 +105,26 @@ def add_protocol_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=Path, default=None, help="write all per-run results and the summary here")
     p.add_argument("--work", type=Path, default=None, help="keep the generated scenes in this folder")
     p.add_argument("-q", "--quiet", action="store_true")
+    add_engine_arguments(p)
+
+
+def add_engine_arguments(p: argparse.ArgumentParser) -> None:
+    """--workers / --address: run the benchmark's runs on Ray (pipelines.batch); serial by default."""
+    p.add_argument("--workers", type=int, default=None,
+                   help="run the runs in parallel on this many CPUs (Ray started here; default: serial)")
+    p.add_argument("--address", default=None, help="run the runs on an existing Ray cluster (auto or ray://HOST:PORT)")
+
+
+def engine_options(args: argparse.Namespace):
+    """pipelines.batch.EngineOptions for --workers N (N > 1) or --address; None = the serial loop."""
+    workers, address = getattr(args, "workers", None), getattr(args, "address", None)
+    if address is None and workers in (None, 1):
+        return None
+    if workers is not None and workers < 1:
+        raise UserError("--workers must be >= 1")
+    from pipelines.batch import EngineOptions
+
+    return EngineOptions(workers=workers, address=address, progress=not getattr(args, "quiet", False))
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -122,11 +142,12 @@ def parse_rows(names: list[str], no_peer: bool) -> list[str]:
 
 
 @contextmanager
-def bench_workdir(args: argparse.Namespace, name: str, seed: int, prefix: str) -> Iterator[Path]:
-    """A fresh work folder: under --work (kept) or a temporary one (removed afterwards)."""
+def bench_workdir(args: argparse.Namespace, name: str, seed: int, prefix: str, tag: str = "") -> Iterator[Path]:
+    """A fresh work folder: under --work (kept; `tag` tells parallel runs of one setting apart) or a
+    temporary one (removed afterwards)."""
     keep = getattr(args, "work", None) is not None
     if keep:
-        work = Path(args.work) / f"{name}_{args.zoom}_s{seed}"
+        work = Path(args.work) / (f"{name}_{args.zoom}_s{seed}" + (f"_{tag}" if tag else ""))
         if work.exists():
             shutil.rmtree(work)
     else:
@@ -144,7 +165,7 @@ Measure = Callable[[BenchContext, str, dict], str]
 
 def bench_setting(name: str, seed: int, args: argparse.Namespace, rows: list[str], measure: Measure,
                   logger: logging.Logger, prefix: str = "bench_",
-                  require_poses: bool = True) -> list[dict[str, Any]]:
+                  require_poses: bool = True, tag: str = "") -> list[dict[str, Any]]:
     """Run every row on one (dataset, seed) setting. `measure(ctx, row, rec)` fills `rec` and returns a
     one-line summary for the log; an exception there is recorded as a failed run, never fatal."""
     from pipelines.datasets import load_dataset
@@ -154,7 +175,7 @@ def bench_setting(name: str, seed: int, args: argparse.Namespace, rows: list[str
         raise UserError(f"dataset {name} has no ground-truth poses")
     idx = select_views(len(ds.views), args.views, args.first, seed)
     out: list[dict[str, Any]] = []
-    with bench_workdir(args, name, seed, prefix) as work:
+    with bench_workdir(args, name, seed, prefix, tag) as work:
         scene_dir, zds = make_bench_scene(ds, idx, work, args.zoom, args.zmin, args.zmax, seed, args.max_side)
         ctx = BenchContext(name, seed, idx, [ds.views[k].name for k in idx], work, scene_dir, zds, args)
         for row in rows:
@@ -174,12 +195,29 @@ def bench_setting(name: str, seed: int, args: argparse.Namespace, rows: list[str
 
 def run_all(args: argparse.Namespace, rows: list[str], measure: Measure, logger: logging.Logger,
             prefix: str, require_poses: bool = True) -> tuple[list[int], list[dict[str, Any]]]:
-    """Every dataset x seed -> (seeds, all run records)."""
+    """Every dataset x seed -> (seeds, all run records). With --workers N (N > 1) / --address each
+    (dataset, seed, row) run is one task of pipelines.batch (its own copy of the setting's scene);
+    the records come back in the serial order."""
     seeds = parse_seeds(args.seeds)
     records: list[dict[str, Any]] = []
-    for name in args.datasets:
-        for seed in seeds:
-            records += bench_setting(name, seed, args, rows, measure, logger, prefix, require_poses)
+    engine = engine_options(args)
+    if engine is None:
+        for name in args.datasets:
+            for seed in seeds:
+                records += bench_setting(name, seed, args, rows, measure, logger, prefix, require_poses)
+        return seeds, records
+    from pipelines.batch import Task, run_tasks
+
+    tasks = [Task(f"{name}/seed {seed}/{row}", bench_setting,
+                  (name, seed, args, [row], measure, logger, prefix, require_poses), {"tag": row})
+             for name in args.datasets for seed in seeds for row in rows]
+    run = run_tasks(tasks, engine, desc=prefix.strip("_"))
+    for res in run.results:
+        if not res.ok:  # a setting that cannot be set up (no such dataset, no poses): fatal, as serially
+            raise UserError(f"{res.key}: {res.error}")
+        records += res.value
+    logger.info("%d runs on %d Ray slots in %.1f s (Ray start-up %.1f s)", len(tasks), run.slots, run.wall_s,
+                run.startup_s)
     return seeds, records
 
 

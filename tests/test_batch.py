@@ -82,3 +82,32 @@ def test_factory_and_messages():
     with pytest.raises(ValueError, match="module:Class"):
         resolve_factory("no_colon")
     assert one_line(RuntimeError("first\nsecond")) == "RuntimeError: first"
+
+
+def _strip_times(x):
+    """A run record without its wall-clock fields (they differ between any two runs)."""
+    if isinstance(x, dict):
+        return {k: _strip_times(v) for k, v in x.items() if k not in ("seconds", "timings", "seconds_per_image", "seconds_mean")}
+    if isinstance(x, list):
+        return [_strip_times(v) for v in x]
+    return x
+
+
+@pytest.mark.slow
+def test_benchmark_runs_on_the_engine_equal_the_serial_ones(ray_cpus, tmp_path):  # noqa: F811
+    import json
+
+    import pipelines.bench_pose_error as bpe
+    from tests.recon_synthetic import write_scene
+
+    scene = write_scene(tmp_path / "syn", n=3, width=320, height=240)
+    # our rows only: pycolmap's multi-threaded matching and mapping differ slightly from process to
+    # process (seen serially too), so the peer rows are not reproducible bit for bit
+    argv = [str(scene), "--methods", "ours-gt,ours-nocue", "-q"]
+    assert bpe.main(argv + ["--json", str(tmp_path / "serial.json")]) == 0
+    assert bpe.main(argv + ["--json", str(tmp_path / "ray.json"), "--workers", "2"]) == 0
+    serial, ray_ = (json.loads((tmp_path / f).read_text()) for f in ("serial.json", "ray.json"))
+    assert [r["row"] for r in ray_["runs"]] == ["ours-gt", "ours-nocue"]
+    assert ray_["runs"][0]["registered"] == 3 and ray_["runs"][0]["max_rel_rot_deg"] < 0.5
+    assert _strip_times(ray_["runs"]) == _strip_times(serial["runs"])
+    assert _strip_times(ray_["summary"]) == _strip_times(serial["summary"])
