@@ -26,9 +26,10 @@ import os
 import socket
 import sys
 import time
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Self
 
 logger = logging.getLogger(__name__)
 
@@ -41,10 +42,11 @@ PROJECT_PACKAGES = ("calib", "depth", "recon", "pipelines", "data_samples")
 class EngineOptions:
     """Where and how a batch runs.
 
-    workers: CPUs of the in-process Ray instance (None: all of this machine's); 1 without an
-    address: serial, in this process. address: None (start Ray here), "auto" or "ray://HOST:PORT"
-    (join a cluster). object_store_mb: object store of the in-process instance (MiB; tasks here
-    exchange file paths and small dicts). max_retries: re-executions of a task whose worker died.
+    workers: CPUs of the in-process Ray instance (None: all of this machine's), or on a joined
+    cluster the most tasks in flight; 1 without an address: serial, in this process.
+    address: None (start Ray here), "auto" or "ray://HOST:PORT" (join a cluster).
+    object_store_mb: object store of the in-process instance (MiB; tasks here exchange file paths
+    and small dicts). max_retries: re-executions of a task whose worker died.
     cpus_per_task: Ray CPUs reserved per task.
     """
 
@@ -121,7 +123,7 @@ def execute(key: str, func: Callable[..., Any], args: tuple, kwargs: dict[str, A
     t0 = time.perf_counter()
     try:
         value, ok, error = func(*args, **kwargs), True, ""
-    except Exception as exc:  # noqa: BLE001 - recorded, the batch goes on
+    except Exception as exc:  # recorded; the batch goes on
         logger.debug("task %s failed", key, exc_info=True)
         value, ok, error = None, False, one_line(exc)
     return TaskResult(key, ok, value, error, time.perf_counter() - t0, socket.gethostname(), os.getpid())
@@ -145,16 +147,14 @@ def start_ray(options: EngineOptions) -> float:
     if ray.is_initialized():
         return 0.0
     t0 = time.perf_counter()
-    common = dict(include_dashboard=False, logging_level=logging.WARNING, log_to_driver=options.log_to_driver)
+    common = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": options.log_to_driver}
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if options.address is None:
         _project_on_pythonpath()
         ray.init(address="local", num_cpus=options.workers or os.cpu_count(),
                  object_store_memory=int(options.object_store_mb) * 2**20, **common)
     else:
-        import importlib as _il
-
-        modules = [_il.import_module(name) for name in PROJECT_PACKAGES]
+        modules = [importlib.import_module(name) for name in PROJECT_PACKAGES]
         ray.init(address=options.address, runtime_env={"py_modules": modules}, **common)
     seconds = time.perf_counter() - t0
     logger.info("Ray %s: %s CPUs, %s GPUs (%.1f s)", "joined" if options.address else "started",
@@ -238,6 +238,8 @@ def _run_on_ray(tasks: Sequence[Task], options: EngineOptions, bar: _Progress,
                         retry_exceptions=False)(execute)
     cpus = ray.cluster_resources().get("CPU", 1.0)
     slots = max(1, int(cpus // options.cpus_per_task))
+    if options.workers is not None:  # on a joined cluster, --workers caps the tasks in flight
+        slots = min(slots, options.workers)
     results: dict[str, TaskResult] = {}
     queue = list(tasks)
     pending: dict[Any, str] = {}
@@ -369,8 +371,8 @@ class ModelActorPool:
             if self._started_ray:
                 ray.shutdown()
 
-    def __enter__(self) -> ModelActorPool:
+    def __enter__(self) -> Self:
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()

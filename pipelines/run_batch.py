@@ -23,12 +23,19 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import UserError, clean_stale_partials, cli_entry, setup_logging, write_json
+from pipelines._common import (
+    UserError,
+    clean_stale_partials,
+    cli_entry,
+    setup_logging,
+    write_json,
+)
 from pipelines.batch import BatchRun, EngineOptions, Task, TaskResult, run_tasks
 
 logger = logging.getLogger("pipelines.run_batch")
@@ -164,14 +171,14 @@ def _fmt(x: Any, nd: int = 3) -> str:
 def batch_markdown(doc: dict[str, Any]) -> str:
     """batch.md: one row per task."""
     eng = doc["engine"]
-    lines = [f"# Batch `{doc['job']}`: {doc['root']}", "",
-             f"{doc['totals']['done']} done, {doc['totals']['failed']} failed, {doc['totals']['resumed']} "
-             f"already complete (--resume), {doc['totals']['pending']} pending; engine {eng.get('engine', '-')}, "
-             f"{eng.get('slots', '-')} slots, Ray start-up {_fmt(eng.get('startup_s'), 1)} s, "
-             f"wall {_fmt(doc.get('wall_s'), 1)} s.", ""]
+    t = doc["totals"]
+    status = (f"{t['done']} done, {t['failed']} failed, {t['resumed']} already complete (--resume), "
+              f"{t['pending']} pending; engine {eng.get('engine', '-')}, {eng.get('slots', '-')} slots, "
+              f"Ray start-up {_fmt(eng.get('startup_s'), 1)} s, wall {_fmt(doc.get('wall_s'), 1)} s.")
+    lines = [f"# Batch `{doc['job']}`: {doc['root']}", "", status, ""]
     if doc["job"] == "recon":
-        lines += ["| scene | status | registered | intrinsics sources | max rel-rot (deg) | max centre err (%) "
-                  "| median rel. dist. err | time (s) | error |", "|---|---|---|---|---|---|---|---|---|"]
+        lines += [("| scene | status | registered | intrinsics sources | max rel-rot (deg) | max centre err (%) "
+                   "| median rel. dist. err | time (s) | error |"), "|---|---|---|---|---|---|---|---|---|"]
         for r in doc["tasks"]:
             gt = r.get("gt") or {}
             src = ", ".join(f"{k} x{v}" for k, v in (r.get("intrinsics_sources") or {}).items()) or "-"
@@ -309,7 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--out", type=Path, required=True, help="output folder")
     p.add_argument("--job", choices=JOBS, default="recon")
     p.add_argument("--workers", type=int, default=None,
-                   help="CPUs of the Ray instance started here (default: all; 1 = serial, no Ray)")
+                   help="CPUs of the Ray instance started here (default: all; 1 = serial, no Ray); "
+                        "with --address the most tasks at once")
     p.add_argument("--address", default=None,
                    help="join an existing Ray cluster: auto or ray://HOST:PORT (default: start Ray here)")
     p.add_argument("--resume", action="store_true", help="skip scenes / chunks whose output is complete")
@@ -332,8 +340,6 @@ def split_job_args(argv: list[str]) -> tuple[list[str], list[str]]:
 
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
-    import sys
-
     own, job_args = split_job_args(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(own)
     setup_logging(quiet=args.quiet, verbose=args.verbose)

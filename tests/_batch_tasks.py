@@ -39,7 +39,7 @@ class Scaler:
         self.batch_sizes: list[int] = []
 
     @classmethod
-    def from_pretrained(cls, scale: float, device: str = "cpu") -> "Scaler":
+    def from_pretrained(cls, scale: float, device: str = "cpu") -> Scaler:
         return cls(scale, device)
 
     def __call__(self, batch: list[float]) -> list[tuple[float, int, str]]:

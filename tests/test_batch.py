@@ -5,7 +5,14 @@ from __future__ import annotations
 
 import pytest
 
-from pipelines.batch import EngineOptions, ModelActorPool, Task, one_line, resolve_factory, run_tasks
+from pipelines.batch import (
+    EngineOptions,
+    ModelActorPool,
+    Task,
+    one_line,
+    resolve_factory,
+    run_tasks,
+)
 from tests import _batch_tasks as bt
 from tests._batch_tasks import ray_cpus  # noqa: F401 - fixture
 

@@ -97,7 +97,7 @@ def test_two_reconstructions_and_one_recorded_failure(batch):
 
 
 def test_a_worker_killed_mid_scene_is_retried(batch):
-    rc, out, doc, killed, _ = batch
+    _, out, doc, killed, _ = batch
     assert killed is not None, "no partial output folder was seen to kill its worker"
     scene, pid = killed
     task = next(t for t in doc["tasks"] if t["name"] == scene)
