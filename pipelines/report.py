@@ -18,32 +18,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from pipelines._common import write_json
+from recon.export import pair_table
 
 logger = logging.getLogger("pipelines.report")
-
-
-def _pair_table(result) -> list[dict[str, Any]]:
-    names = [v.name for v in result.views]
-    used = {(min(p.i, p.j), max(p.i, p.j)): p for p in result.pointmaps.pairs}
-    rows = []
-    for (a, b), geo in sorted(result.pointmaps.geometries.items()):
-        row: dict[str, Any] = {
-            "i": names[a], "j": names[b],
-            "matches": geo.num_matches, "inliers": geo.num_inliers,
-            "median_tri_angle_deg": round(float(geo.median_tri_angle_deg), 3),
-        }
-        if (a, b) in used:
-            row["status"] = "used"
-            row["generator"] = used[(a, b)].info.get("generator", result.pointmaps.method)
-            row["valid_fraction_i"] = round(float(used[(a, b)].valid_i.mean()), 4)
-        elif (a, b) in set(getattr(result.pointmaps, "sparse_only", [])):
-            row["status"] = "matched"
-            row["reason"] = "verified; matches used by the refinement only (not among the strongest partners)"
-        else:
-            row["status"] = "dropped"
-            row["reason"] = result.pointmaps.dropped.get(f"{a}_{b}", geo.reason)
-        rows.append(row)
-    return rows
 
 
 def evaluate_against_gt(result, scene_dir: Path | None) -> dict[str, Any]:
@@ -147,7 +124,11 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
         "images": images,
         "skipped": dict(result.skipped),
         "ignored_files": list(ignored),
-        "pair_graph": {"graph": opts.graph, "generator": result.pointmaps.method, "pairs": _pair_table(result)},
+        "pair_graph": {"graph": opts.graph, "generator": result.pointmaps.method,
+                       "generator_description": _generator_description(result.pointmaps.method),
+                       **({"generator_info": result.pointmaps.info} if getattr(result.pointmaps, "info", None) else {}),
+                       "pairs": pair_table(result)},
+        "calibration_methods": _calibration_descriptions(v["intrinsics_source"] for v in images.values()),
         "alignment": {
             "loss": float(scene.loss),
             "iterations": opt.get("iterations"),
@@ -170,6 +151,28 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
     if gt:
         rep["ground_truth"] = gt
     return rep
+
+
+def _generator_description(name: str) -> str:
+    from recon import generators
+
+    try:
+        return generators.get(name).description
+    except ValueError:
+        return ""
+
+
+def _calibration_descriptions(sources) -> dict[str, str]:
+    """{method: one-line description} of the calibration methods behind the given sources
+    ("multiview+refined" -> multiview)."""
+    from calib import registry
+
+    out = {}
+    for source in sources:
+        base = str(source).split("+")[0]
+        if base in registry.names():
+            out[base] = registry.get(base).description
+    return dict(sorted(out.items()))
 
 
 def _fmt(x: Any, nd: int = 3) -> str:
@@ -210,6 +213,8 @@ def report_markdown(rep: dict[str, Any]) -> str:
         lines.append(f"| {name} | {k['fx']:.2f} | {k['fy']:.2f} | {k['cx']:.2f} | {k['cy']:.2f} | "
                      f"{k['width']}x{k['height']} | {e['intrinsics_source']} | {_fmt(e['intrinsics_confidence'], 2)} | "
                      f"{100 * e['valid_depth_fraction']:.1f}% |")
+    if rep.get("calibration_methods"):
+        lines += [""] + [f"- {name}: {desc}" for name, desc in rep["calibration_methods"].items()]
     if not gt.get("poses"):
         lines += ["", "![cameras](cameras.png)"]
     if rep["skipped"]:
@@ -218,8 +223,13 @@ def report_markdown(rep: dict[str, Any]) -> str:
     if rep.get("ignored_files"):
         lines += ["", f"Ignored non-image files: {', '.join(rep['ignored_files'])}"]
     pg = rep["pair_graph"]
-    lines += ["", f"## Pair graph ({pg['graph']}, generator {pg['generator']})", "",
-              "| pair | status | matches | inliers | median tri. angle (deg) | note |", "|---|---|---|---|---|---|"]
+    lines += ["", f"## Pair graph ({pg['graph']}, generator {pg['generator']})", ""]
+    if pg.get("generator_description"):
+        lines += [f"Generator: {pg['generator_description']}"
+                  + (f"; checkpoint `{pg['generator_info']['checkpoint']}`"
+                     if isinstance(pg.get("generator_info"), dict) and pg["generator_info"].get("checkpoint") else ""),
+                  ""]
+    lines += ["| pair | status | matches | inliers | median tri. angle (deg) | note |", "|---|---|---|---|---|---|"]
     for p in pg["pairs"]:
         note = p.get("reason", p.get("generator", ""))
         lines.append(f"| {p['i']} - {p['j']} | {p['status']} | {p['matches']} | {p['inliers']} | "

@@ -20,7 +20,14 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
+from calib.geometry import triangulate_linear
 from recon.features import Features, TwoViewGeometry
+from recon.pycolmap_bridge import (
+    c2w_from_rigid,
+    image_cam_from_world,
+    quiet_pycolmap,
+    rigid_from_c2w,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -80,7 +87,7 @@ def triangulate_tracks(
     observations whose reprojection error exceeds `max_error_px` (and re-triangulation).
     Returns (kept tracks, (T, 3) world points); tracks whose rays meet under less than
     `min_angle_deg` or that end with < 2 observations are dropped."""
-    P = [_world_to_cam(T) for T in cam_to_world]
+    P = np.array([_world_to_cam(T) for T in cam_to_world])
     centres = np.array([np.asarray(T)[:3, 3] for T in cam_to_world])
     kept_tracks: list[np.ndarray] = []
     kept_points: list[np.ndarray] = []
@@ -93,8 +100,8 @@ def triangulate_tracks(
         for L, group in by_len.items():
             arr = np.stack(group)  # (n, L, 2)
             n = arr.shape[0]
-            A = np.zeros((n, 2 * L, 4))
             uv = np.zeros((n, L, 2))
+            xn = np.zeros((n, L, 2))
             for o in range(L):
                 views = arr[:, o, 0]
                 kps = arr[:, o, 1]
@@ -103,13 +110,9 @@ def triangulate_tracks(
                     pts = features[v].keypoints[kps[sel]]
                     uv[sel, o] = pts
                     K = intrinsics[v]
-                    x = (pts[:, 0] - K.cx) / K.fx
-                    y = (pts[:, 1] - K.cy) / K.fy
-                    Pv = P[v]
-                    A[sel, 2 * o] = x[:, None] * Pv[2] - Pv[0]
-                    A[sel, 2 * o + 1] = y[:, None] * Pv[2] - Pv[1]
-            _, _, Vt = np.linalg.svd(A)
-            Xh = Vt[:, -1]
+                    xn[sel, o, 0] = (pts[:, 0] - K.cx) / K.fx
+                    xn[sel, o, 1] = (pts[:, 1] - K.cy) / K.fy
+            Xh = triangulate_linear(xn, P[arr[:, :, 0]])
             with np.errstate(divide="ignore", invalid="ignore"):
                 X = Xh[:, :3] / Xh[:, 3:4]
             err = np.full((n, L), np.inf)
@@ -195,16 +198,6 @@ def _reprojection_errors(tracks, points, features, intrinsics, cam_to_world) -> 
     return np.split(err, np.cumsum(lens)[:-1])
 
 
-def quiet_pycolmap(level: int = 2) -> None:
-    """Silence pycolmap's glog output below `level` (2 = errors only)."""
-    try:
-        import pycolmap
-
-        pycolmap.logging.minloglevel = int(level)
-    except (ImportError, AttributeError):  # pragma: no cover - older pycolmap
-        pass
-
-
 def _ba_camera(cam: Intrinsics, camera_id: int, free: bool):
     """The pycolmap camera of one view in the bundle adjustment: PINHOLE when its intrinsics are
     held; a freed camera with square pixels (fx = fy, as every estimator here returns) becomes
@@ -222,7 +215,6 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
                    refine_focal=False, num_threads=1, refine_pp=False, free_views=frozenset()):
     import pycolmap
 
-    from recon.colmap import c2w_from_rigid, rigid_from_c2w
 
     rec = pycolmap.Reconstruction()
     used_views = sorted({int(v) for tr in tracks for v in tr[:, 0]})
@@ -260,8 +252,7 @@ def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scal
     new_c2w = [np.array(T, dtype=np.float64) for T in cam_to_world]
     for v in used_views:
         image = rec.image(v + 1)
-        cfw = image.cam_from_world
-        new_c2w[v] = c2w_from_rigid(cfw() if callable(cfw) else cfw)
+        new_c2w[v] = c2w_from_rigid(image_cam_from_world(image))
     new_points = np.array([rec.point3D(pid).xyz for pid in point_ids]).reshape(-1, 3)
     new_intr = list(intrinsics)
     if refine_focal or refine_pp or free_views:
