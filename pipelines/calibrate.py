@@ -96,11 +96,39 @@ def _grid(text: str, option: str) -> tuple[int, int]:
     return cols, rows
 
 
+def calibrate_from_args(images: list[Path], args: argparse.Namespace):
+    """`calib.calibrate` with the options of this command's parser (also used by `run_batch`)."""
+    from calib.auto import calibrate
+
+    cols, rows = _grid(args.pattern_size, "--pattern-size")
+    charuco = None
+    if args.board == "charuco":
+        from calib.pattern import CharucoSpec
+
+        if not 0.0 < args.charuco_marker_ratio < 1.0:
+            raise UserError("--charuco-marker-ratio must be in (0, 1)")
+        charuco = CharucoSpec(_grid(args.charuco_squares, "--charuco-squares"), 1.0, args.charuco_marker_ratio,
+                              args.charuco_dict)
+    return calibrate(
+        images,
+        method=args.method,
+        intrinsics_file=args.intrinsics,
+        dmcalib_weights=args.dmcalib_weights,
+        max_side=args.max_side,
+        pattern_size=(cols, rows),
+        charuco=charuco,
+        prior_hfov_deg=args.prior_hfov,
+        **({} if args.dmcalib_weights is None and args.method != "dmcalib" else
+           {"dmcalib_base": args.dmcalib_base, "device": args.device, "steps": args.steps, "ensemble": args.ensemble,
+            "dtype": args.dtype, "attention_slicing": args.attention_slicing, "vae_tiling": args.vae_tiling}),
+    )
+
+
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.quiet)
-    from calib.auto import calibrate, write_intrinsics_file
+    from calib.auto import write_intrinsics_file
     from calib.image_io import ImageReadError, open_image_file
 
     images = []
@@ -116,28 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     names = [p.name for p in images]
     if len(set(names)) != len(names):
         raise UserError("two inputs share a file name; intrinsics.json is keyed by file name")
-    cols, rows = _grid(args.pattern_size, "--pattern-size")
-    charuco = None
-    if args.board == "charuco":
-        from calib.pattern import CharucoSpec
-
-        if not 0.0 < args.charuco_marker_ratio < 1.0:
-            raise UserError("--charuco-marker-ratio must be in (0, 1)")
-        charuco = CharucoSpec(_grid(args.charuco_squares, "--charuco-squares"), 1.0, args.charuco_marker_ratio,
-                              args.charuco_dict)
-    results = calibrate(
-        images,
-        method=args.method,
-        intrinsics_file=args.intrinsics,
-        dmcalib_weights=args.dmcalib_weights,
-        max_side=args.max_side,
-        pattern_size=(cols, rows),
-        charuco=charuco,
-        prior_hfov_deg=args.prior_hfov,
-        **({} if args.dmcalib_weights is None and args.method != "dmcalib" else
-           {"dmcalib_base": args.dmcalib_base, "device": args.device, "steps": args.steps, "ensemble": args.ensemble,
-            "dtype": args.dtype, "attention_slicing": args.attention_slicing, "vae_tiling": args.vae_tiling}),
-    )
+    results = calibrate_from_args(images, args)
     if args.json:
         import json
 

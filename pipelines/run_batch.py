@@ -36,7 +36,7 @@ from pipelines._common import (
     setup_logging,
     write_json,
 )
-from pipelines.batch import BatchRun, EngineOptions, Task, TaskResult, run_tasks
+from pipelines.batch import BatchRun, EngineOptions, ModelActorPool, Task, TaskResult, one_line, run_tasks
 
 logger = logging.getLogger("pipelines.run_batch")
 
@@ -124,24 +124,16 @@ def recon_scene(scene_dir: str, out_dir: str, job_args: list[str], overwrite: bo
 
 def _calibrate_call(paths: list[Path], job_args: list[str]):
     """calib.calibrate with the `calibrate` command's options."""
-    from calib.auto import calibrate
-    from pipelines.calibrate import _grid, build_parser
+    from pipelines.calibrate import build_parser, calibrate_from_args
 
-    args = build_parser().parse_args([*map(str, paths), *job_args])
-    charuco = None
-    if args.board == "charuco":
-        from calib.pattern import CharucoSpec
-
-        charuco = CharucoSpec(_grid(args.charuco_squares, "--charuco-squares"), 1.0, args.charuco_marker_ratio,
-                              args.charuco_dict)
-    return calibrate(paths, method=args.method, intrinsics_file=args.intrinsics, dmcalib_weights=args.dmcalib_weights,
-                     max_side=args.max_side, pattern_size=_grid(args.pattern_size, "--pattern-size"),
-                     charuco=charuco, prior_hfov_deg=args.prior_hfov)
+    return calibrate_from_args(paths, build_parser().parse_args([*map(str, paths), *job_args]))
 
 
-def calibrate_chunk(paths: list[str], job_args: list[str], out_file: str) -> dict[str, Any]:
-    """Calibrate one chunk of images -> {"images": {name: intrinsics + source + confidence},
-    "skipped": {name: reason}}; also written atomically to `out_file` (for --resume)."""
+def _entry(result) -> dict[str, Any]:
+    return dict(result.intrinsics.to_dict(), source=result.source, confidence=round(float(result.confidence), 4))
+
+
+def _readable(paths: list[str]) -> tuple[list[Path], dict[str, str]]:
     from calib.image_io import ImageReadError, open_image_file
 
     readable, skipped = [], {}
@@ -152,13 +144,74 @@ def calibrate_chunk(paths: list[str], job_args: list[str], out_file: str) -> dic
             readable.append(p)
         except ImageReadError as exc:
             skipped[p.name] = f"unreadable: {exc}"
-    images = {}
-    if readable:
-        for r in _calibrate_call(readable, job_args):
-            images[r.image] = dict(r.intrinsics.to_dict(), source=r.source, confidence=round(float(r.confidence), 4))
+    return readable, skipped
+
+
+def calibrate_chunk(paths: list[str], job_args: list[str], out_file: str) -> dict[str, Any]:
+    """Calibrate one chunk of images -> {"images": {name: intrinsics + source + confidence},
+    "skipped": {name: reason}}; also written atomically to `out_file` (for --resume)."""
+    readable, skipped = _readable(paths)
+    images = {r.image: _entry(r) for r in _calibrate_call(readable, job_args)} if readable else {}
     doc = {"inputs": [Path(p).name for p in paths], "images": images, "skipped": skipped}
     write_json(out_file, doc)
     return doc
+
+
+class LearnedCalibrator:
+    """Body of a long-lived model actor for `--job calibrate -- --method dmcalib ...`: the DM-Calib
+    model is loaded once per actor (one per GPU) and kept between batches of image paths."""
+
+    def __init__(self, job_args: list[str], device: str = "cpu"):
+        from pipelines.calibrate import build_parser
+
+        self.job_args, self.device = list(job_args), device
+        self.args = build_parser().parse_args(["-", *job_args])
+        self.args.device = device
+
+    @classmethod
+    def from_pretrained(cls, job_args: list[str], device: str = "cpu") -> "LearnedCalibrator":
+        return cls(job_args, device)
+
+    def __call__(self, paths: list[Path]) -> list[dict[str, Any]]:
+        """One intrinsics entry per image (DM-Calib batches the images of the call)."""
+        from pipelines.calibrate import calibrate_from_args
+
+        return [_entry(r) for r in calibrate_from_args(list(paths), self.args)]
+
+
+def uses_learned_model(job_args: list[str]) -> bool:
+    """Whether the calibrate job runs the learned calibrator (then on model actors)."""
+    from pipelines.calibrate import build_parser
+
+    args = build_parser().parse_args(["-", *job_args])
+    return args.method == "dmcalib"
+
+
+def run_learned_calibration(tasks: list[Task], job_args: list[str], engine: EngineOptions, on_result
+                            ) -> BatchRun:
+    """The calibrate chunks through ModelActorPool (one DM-Calib actor per GPU, CPU actors without),
+    each chunk's images batched; a failing chunk is recorded and the others go on."""
+    t0 = time.perf_counter()
+    results: list[TaskResult] = []
+    with ModelActorPool("pipelines.run_batch:LearnedCalibrator", {"job_args": list(job_args)}, method="__call__",
+                        batch_size=8, options=engine) as pool:
+        startup = time.perf_counter() - t0
+        for task in tasks:
+            paths, _, out_file = task.args
+            ts = time.perf_counter()
+            try:
+                readable, skipped = _readable(paths)
+                entries = pool.map(readable) if readable else []
+                doc = {"inputs": [Path(p).name for p in paths],
+                       "images": {p.name: e for p, e in zip(readable, entries)}, "skipped": skipped}
+                write_json(out_file, doc)
+                res = TaskResult(task.key, True, doc, seconds=time.perf_counter() - ts)
+            except Exception as exc:  # noqa: BLE001 - recorded per chunk, the batch goes on
+                res = TaskResult(task.key, False, error=one_line(exc), seconds=time.perf_counter() - ts)
+            results.append(res)
+            on_result(res)
+        slots = pool.num_actors
+    return BatchRun(results, "serial" if engine.serial else "ray", slots, startup, time.perf_counter() - t0)
 
 
 # ------------------------------------------------------------------------------------------
@@ -371,7 +424,10 @@ def main(argv: list[str] | None = None) -> int:
             res = TaskResult(res.key, True, chunk_summary(res.value), res.error, res.seconds, res.host, res.pid)
         summary.record(res)
 
-    run = run_tasks(tasks, engine, desc=args.job, on_result=on_result)
+    if args.job == "calibrate" and tasks and uses_learned_model(job_args):
+        run = run_learned_calibration(tasks, job_args, engine, on_result)
+    else:
+        run = run_tasks(tasks, engine, desc=args.job, on_result=on_result)
     summary.finish(run)
     if args.job == "calibrate":
         _merge_intrinsics(out, names)

@@ -204,3 +204,50 @@ def test_bad_usage(tmp_path, capsys):
     assert main([str(tmp_path / "root"), "-o", str(tmp_path / "o"), "--", "-o", "x"]) == 2
     assert "must not set -o" in capsys.readouterr().err
     assert main([str(tmp_path / "root"), "-o", str(tmp_path / "o"), "--", "--no-such-option"]) == 2
+
+
+def test_learned_calibrator_runs_on_model_actors(tmp_path, ray_cpus):  # noqa: F811
+    """The calibrate chunks go through ModelActorPool: one long-lived actor (a CPU actor here,
+    one per GPU on a GPU cluster) holds the calibrator and batches each chunk's images; the
+    results equal the serial calibration."""
+    from calib import calibrate
+    from pipelines.batch import EngineOptions, Task
+    from pipelines.run_batch import calibrate_chunk, run_learned_calibration
+
+    paths = [str(p) for p in sorted((TOY / "images").iterdir())]
+    job = ["--method", "prior", "--prior-hfov", "50"]
+    tasks = [Task(f"chunk_{k}", calibrate_chunk, (paths[k * 4:(k + 1) * 4], job, str(tmp_path / f"c{k}.json")))
+             for k in range(2)]
+    seen = []
+    run = run_learned_calibration(tasks, job, EngineOptions(workers=2, progress=False), seen.append)
+    assert run.engine == "ray" and run.slots == 1 and [r.ok for r in run.results] == [True, True]
+    expected = {r.image: r.intrinsics.to_dict() for r in calibrate(paths, method="prior", prior_hfov_deg=50.0)}
+    for k in range(2):
+        doc = json.loads((tmp_path / f"c{k}.json").read_text())
+        assert len(doc["images"]) == 4 and [r.key for r in seen] == ["chunk_0", "chunk_1"]
+        for name, entry in doc["images"].items():
+            assert {key: entry[key] for key in expected[name]} == pytest.approx(expected[name], rel=1e-12)
+
+
+def test_dmcalib_job_uses_one_model_for_every_chunk(tmp_path, monkeypatch):
+    """`run_batch --job calibrate -- --method dmcalib`: serial run, the learned estimator called per
+    chunk through the model host; its intrinsics reach intrinsics.json with source dmcalib."""
+    pytest.importorskip("diffusers")
+    import calib.dmcalib as dm_mod
+    from calib.camera import Intrinsics
+    from calib.registry import Estimate
+    from pipelines import run_batch
+
+    calls, hosts = [], []
+    monkeypatch.setattr(dm_mod, "estimate_dmcalib", lambda req: calls.append(len(req)) or [
+        Estimate(Intrinsics.centred(333.0, w, h), 0.9) for w, h in req.sizes])
+    real_init = run_batch.LearnedCalibrator.__init__
+    monkeypatch.setattr(run_batch.LearnedCalibrator, "__init__",
+                        lambda self, *a, **k: hosts.append(1) or real_init(self, *a, **k))
+    out = tmp_path / "out"
+    assert main([str(TOY / "images"), "-o", str(out), "--job", "calibrate", "--chunk", "3", "--workers", "1", "-q",
+                 "--", "--method", "dmcalib", "--weights", str(tmp_path), "--base", str(tmp_path)]) == 0
+    got = json.loads((out / "intrinsics.json").read_text())
+    assert len(got) == 8 and {e["source"] for e in got.values()} == {"dmcalib"}
+    assert {e["fx"] for e in got.values()} == {333.0}
+    assert hosts == [1] and sum(calls) == 8  # one model host for the three chunks
