@@ -50,7 +50,7 @@ from calib.sd_components import (
     resolve_root,
     torch_dtype,
 )
-from depth.api import DepthResult
+from depth.result import DepthResult
 
 if TYPE_CHECKING:
     import torch
