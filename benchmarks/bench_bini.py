@@ -3,15 +3,22 @@ against a straightforward implementation of the same method (SciPy sparse matric
 A^T W A assembled each iteration, scipy.sparse.linalg.cg with a Jacobi preconditioner, at most
 150 IRLS iterations), measured in the same run on the same synthetic scene.
 
-Scene (perspective, exact normals): a wavy wall at 3 m and a fronto-parallel box face at 2 m
-(a 1 m jump the normals cannot see), f = 1.2 W; the depth prior is the ground truth with a +5 %
-scale error and 1 % multiplicative noise. Errors are mean |d - d_gt| / d_gt, raw and after
-median scale alignment (the prior's +5 % scale is kept by design).
+Scenes (perspective, exact normals):
+- "smooth" (wall_box): a wavy wall at 3 m and a fronto-parallel box face at 2 m (a 1 m jump the
+  normals cannot see), size x size pixels, f = 1.2 W; the depth prior is the ground truth with a
+  +5 % scale error and 1 % multiplicative noise.
+- "jump" (sphere_plane): a sphere (radius 0.6 m, centre 2.2 m away) in front of a slanted plane
+  (3 m on the axis, tilted about both image axes): a real depth discontinuity at the sphere's rim
+  where the normals turn grazing; (9/8 size) x (27/32 size) pixels (1152 x 864 at the default
+  size), f = 0.9 W; the prior is the ground truth with 2 % multiplicative noise.
+Errors are mean |d - d_gt| / d_gt, raw and after median scale alignment (the smooth scene's +5 %
+prior scale is kept by design).
 
 Each method runs in its own child process (peak RSS per method, ru_maxrss; the scene arrays
-count too). Usage:
-    python benchmarks/bench_bini.py                 # 1024 x 1024, default lambda
-    python benchmarks/bench_bini.py --size 512 --lam 100 --json out.json
+count too); "fast" is timed twice in the same process when --repeat 2 (the first call includes
+one-off costs such as loading compiled kernels). Usage:
+    python benchmarks/bench_bini.py                 # both scenes at 1 MP, default lambda
+    python benchmarks/bench_bini.py --scene jump --size 512 --lam 100 --json out.json
 """
 
 from __future__ import annotations
@@ -61,6 +68,34 @@ def wall_box_scene(size: int = 1024, seed: int = 0, wall: float = 3.0, box: floa
     rng = np.random.default_rng(seed)
     prior = depth * 1.05 * (1.0 + 0.01 * rng.standard_normal(depth.shape))
     return K, N, depth, prior
+
+
+def sphere_plane_scene(size: int = 1024, seed: int = 0, plane: float = 3.0, sx: float = 0.25, sy: float = -0.15,
+                       centre=(0.15, 0.05, 2.2), radius: float = 0.6, noise: float = 0.02):
+    """A sphere in front of a slanted plane, (9/8 size) x (27/32 size) pixels: (intrinsics, normals,
+    depth_gt, prior) as wall_box_scene. Plane: depth = plane / (1 - sx x - sy y) along the ray
+    (x, y, 1); the sphere's rim is a depth jump of ~0.7-1 m."""
+    W, H = round(size * 9 / 8), round(size * 27 / 32)
+    K = Intrinsics.centred(0.9 * W, W, H)
+    rays = K.pixel_rays()
+    depth = plane / (1.0 - sx * rays[..., 0] - sy * rays[..., 1])
+    n_plane = np.array([sx, sy, -1.0]) / np.linalg.norm([sx, sy, -1.0])
+    N = np.broadcast_to(n_plane, (H, W, 3)).copy()
+    C = np.asarray(centre, float)
+    a = (rays**2).sum(-1)
+    b = -2.0 * rays @ C
+    disc = b * b - 4.0 * a * (C @ C - radius**2)
+    hit = disc > 0
+    t = (-b[hit] - np.sqrt(disc[hit])) / (2.0 * a[hit])  # depth (ray z = 1) of the near side
+    depth[hit] = t
+    n_sphere = rays[hit] * t[:, None] - C
+    N[hit] = n_sphere / np.linalg.norm(n_sphere, axis=1, keepdims=True)
+    rng = np.random.default_rng(seed)
+    prior = depth * (1.0 + noise * rng.standard_normal(depth.shape))
+    return K, N, depth, prior
+
+
+SCENES = {"smooth": wall_box_scene, "jump": sphere_plane_scene}
 
 
 def depth_errors(depth: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -170,69 +205,93 @@ def bini_baseline(normals, mask, K: Intrinsics, depth_prior=None, lam=1.0, k=2.0
 # ---------------------------------------------------------------------------------------------
 
 
-def worker(method: str, size: int, lam: float | None) -> dict:
-    K, N, depth_gt, prior = wall_box_scene(size)
+def worker(method: str, scene: str, size: int, lam: float | None, repeat: int = 1) -> dict:
+    K, N, depth_gt, prior = SCENES[scene](size)
     mask = np.ones(depth_gt.shape, bool)
-    t0 = time.perf_counter()
-    c0 = time.process_time()
+    first = None
     if method == "fast":
         from recon import bini
 
-        res = bini.integrate_detailed(N, mask, K, depth_prior=prior, lam=lam)
+        for i in range(max(1, repeat)):
+            t0 = time.perf_counter()
+            c0 = time.process_time()
+            res = bini.integrate_detailed(N, mask, K, depth_prior=prior, lam=lam)
+            if i == 0 and repeat > 1:
+                first = time.perf_counter() - t0
         depth = res.depth
         info = {"iterations": res.iterations, "cg_iterations": int(sum(res.cg_iterations)), "lam": res.info["lam"],
                 "aggregations": res.info["aggregations"]}
     else:
+        t0 = time.perf_counter()
+        c0 = time.process_time()
         if lam is None:
             raise SystemExit("the baseline needs an explicit --lam (the parent passes the fast run's value)")
         depth, info = bini_baseline(N, mask, K, depth_prior=prior, lam=lam)
         info["lam"] = lam
     seconds = time.perf_counter() - t0
     cpu = time.process_time() - c0
-    out = {"method": method, "seconds": seconds, "cpu_seconds": cpu, **info, **depth_errors(depth, depth_gt)}
+    out = {"method": method, "scene": scene, "width": int(K.width), "height": int(K.height), "seconds": seconds,
+           "cpu_seconds": cpu, **info, **depth_errors(depth, depth_gt),
+           "prior_rel_error": float(np.mean(np.abs(prior - depth_gt) / depth_gt))}
+    if first is not None:
+        out["first_call_seconds"] = first
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return out
 
 
-def run_child(method: str, size: int, lam: float | None) -> dict:
-    cmd = [sys.executable, __file__, "--worker", method, "--size", str(size)]
+def run_child(method: str, scene: str, size: int, lam: float | None, repeat: int = 1) -> dict:
+    cmd = [sys.executable, __file__, "--worker", method, "--scene", scene, "--size", str(size), "--repeat", str(repeat)]
     if lam is not None:
         cmd += ["--lam", repr(lam)]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
-        raise SystemExit(f"{method} run failed:\n{proc.stderr[-2000:]}")
+        raise SystemExit(f"{method} run on {scene} failed:\n{proc.stderr[-2000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--size", type=int, default=1024, help="image side in pixels (default 1024 -> 1 MP)")
-    ap.add_argument("--lam", type=float, default=None, help="prior weight (default: recon.bini automatic)")
-    ap.add_argument("--skip-baseline", action="store_true")
-    ap.add_argument("--json", type=Path, default=None, help="write the figures as JSON here")
-    ap.add_argument("--worker", choices=["fast", "baseline"], help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
-    if args.worker:
-        print(json.dumps(worker(args.worker, args.size, args.lam)))
-        return 0
-    fast = run_child("fast", args.size, args.lam)
+def bench_scene(scene: str, size: int, lam: float | None, baseline: bool, repeat: int) -> dict:
+    fast = run_child("fast", scene, size, lam, repeat)
     rows = [fast]
-    if not args.skip_baseline:
-        rows.append(run_child("baseline", args.size, fast["lam"]))
-    print(f"BiNI benchmark: {args.size}x{args.size} ({args.size * args.size / 1e6:.2f} MP), perspective, prior "
-          f"lambda={fast['lam']:.4g}; cpus={os.cpu_count()}, load={os.getloadavg()[0]:.1f}")
+    if baseline:
+        rows.append(run_child("baseline", scene, size, fast["lam"]))
+    print(f"\nBiNI benchmark, scene {scene!r}: {fast['width']}x{fast['height']} "
+          f"({fast['width'] * fast['height'] / 1e6:.2f} MP), perspective, prior lambda={fast['lam']:.4g} "
+          f"(prior error {fast['prior_rel_error']:.4f}); cpus={os.cpu_count()}, load={os.getloadavg()[0]:.1f}")
     print(f"{'method':<10}{'seconds':>9}{'cpu s':>8}{'IRLS':>6}{'CG':>7}{'err raw':>10}{'err aligned':>13}"
           f"{'peak RSS MB':>13}")
     for r in rows:
         print(f"{r['method']:<10}{r['seconds']:>9.2f}{r['cpu_seconds']:>8.1f}{r['iterations']:>6}{r['cg_iterations']:>7}"
               f"{r['rel_error_raw']:>10.5f}{r['rel_error_scale_aligned']:>13.6f}{r['peak_rss_mb']:>13.0f}")
-    summary = {"size": args.size, "lam": fast["lam"], "cpus": os.cpu_count(), "load": os.getloadavg()[0], "runs": rows}
+    if "first_call_seconds" in fast:
+        print(f"fast, first call in its process: {fast['first_call_seconds']:.2f} s")
+    summary = {"scene": scene, "width": fast["width"], "height": fast["height"], "lam": fast["lam"],
+               "load": os.getloadavg()[0], "runs": rows}
     if len(rows) == 2:
         summary["speedup"] = rows[1]["seconds"] / rows[0]["seconds"]
-        print(f"speed-up vs baseline: {summary['speedup']:.1f}x; aligned error fast/baseline: "
+        print(f"speed-up vs baseline (wall time): {summary['speedup']:.1f}x; aligned error fast/baseline: "
               f"{rows[0]['rel_error_scale_aligned'] / rows[1]['rel_error_scale_aligned']:.3f}")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--size", type=int, default=1024,
+                    help="scene size (default 1024: smooth 1024x1024, jump 1152x864, both ~1 MP)")
+    ap.add_argument("--scene", choices=["smooth", "jump", "both"], default="both")
+    ap.add_argument("--lam", type=float, default=None, help="prior weight (default: recon.bini automatic)")
+    ap.add_argument("--repeat", type=int, default=2,
+                    help="fast runs per process; the last is reported, the first call's time too (default 2)")
+    ap.add_argument("--skip-baseline", action="store_true")
+    ap.add_argument("--json", type=Path, default=None, help="write the figures as JSON here")
+    ap.add_argument("--worker", choices=["fast", "baseline"], help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(args.worker, args.scene, args.size, args.lam, args.repeat)))
+        return 0
+    scenes = ["smooth", "jump"] if args.scene == "both" else [args.scene]
+    results = [bench_scene(s, args.size, args.lam, not args.skip_baseline, args.repeat) for s in scenes]
     if args.json:
-        args.json.write_text(json.dumps(summary, indent=2))
+        args.json.write_text(json.dumps({"size": args.size, "cpus": os.cpu_count(), "scenes": results}, indent=2))
     return 0
 
 
