@@ -184,59 +184,45 @@ class _Grid:
         self.no_down = (good & ~down).astype(np.float64) * self.ny2
         self.no_up = (good & ~up).astype(np.float64) * self.ny2
 
+        # edge ids on the grid (solver edge order: horizontal then vertical, row-major; -1 = none)
+        self.edge_index_h = np.full(self.vh.shape, -1, np.int64)
+        self.edge_index_h[self.vh] = np.arange(int(self.vh.sum()))
+        self.edge_index_v = np.full(self.vv.shape, -1, np.int64)
+        self.edge_index_v[self.vv] = int(self.vh.sum()) + np.arange(int(self.vv.sum()))
+        self.n_edges = int(self.vh.sum() + self.vv.sum())
+
     def to_grid(self, values: np.ndarray) -> np.ndarray:
         out = np.zeros(self.shape)
         out.ravel()[self.flat] = values
         return out
 
     def weights(self, zg: np.ndarray, k: float):
-        """Forward weights (wh, wv) on the grid and the edge differences (dzh, dzv)."""
-        dzh = (zg[:, 1:] - zg[:, :-1]) * self.fh
-        dzv = (zg[1:, :] - zg[:-1, :]) * self.fv
+        """Forward weights (wh, wv) on the grid and the edge differences (dzh, dzv): w+ =
+        sigmoid(k ((A- z)^2 - (A+ z)^2)) per pixel and axis, a missing neighbour's term = 0."""
         H, W = self.shape
-        af = np.zeros((H, W))
-        ab = np.zeros((H, W))
-        np.multiply(self.ch[:, :-1], dzh, out=af[:, :-1])
-        np.multiply(self.ch[:, 1:], dzh, out=ab[:, 1:])
-        wh = _sigmoid(ab * ab - af * af, k)
-        af[:] = 0.0
-        ab[:] = 0.0
-        np.multiply(self.cv[:-1, :], dzv, out=af[:-1, :])
-        np.multiply(self.cv[1:, :], dzv, out=ab[1:, :])
-        wv = _sigmoid(ab * ab - af * af, k)
+        K = _kernels().for_rows(H * W)
+        wh, wv = np.empty((H, W)), np.empty((H, W))
+        dzh, dzv = np.empty((H, W - 1)), np.empty((H - 1, W))
+        K.grid_weights(zg, self.ch, self.cv, self.fh, self.fv, float(k), wh, wv, dzh, dzv)
         return wh, wv, dzh, dzv
 
     def energy(self, wh, wv, dzh, dzv) -> float:
         """sum_j w_j (A_j z - b_j)^2 over the four one-sided blocks; rows with a missing neighbour
         add w g^2 (as in the reference's stacked formulation)."""
-        e = 0.0
-        rf = self.ch[:, :-1] * dzh + self.nx[:, :-1]
-        rb = self.ch[:, 1:] * dzh + self.nx[:, 1:]
-        e += float((self.fh * (wh[:, :-1] * rf * rf + (1.0 - wh[:, 1:]) * rb * rb)).sum())
-        rf = self.cv[:-1, :] * dzv + self.ny[:-1, :]
-        rb = self.cv[1:, :] * dzv + self.ny[1:, :]
-        e += float((self.fv * (wv[:-1, :] * rf * rf + (1.0 - wv[1:, :]) * rb * rb)).sum())
-        e += float((wh * self.no_right).sum() + ((1.0 - wh) * self.no_left).sum())
-        e += float((wv * self.no_down).sum() + ((1.0 - wv) * self.no_up).sum())
-        return e
+        return float(_kernels().for_rows(self.fh.size).grid_energy(
+            wh, wv, dzh, dzv, self.ch, self.cv, self.nx, self.ny, self.fh, self.fv,
+            self.no_right, self.no_left, self.no_down, self.no_up,
+        ))
 
     def normal_equations(self, wh, wv):
         """Edge weights (solver edge order: horizontal then vertical, row-major) and the
         right-hand side per node of A^T W A z = A^T W b."""
-        a = wh[:, :-1]
-        c = 1.0 - wh[:, 1:]
-        eh = a * self.ch2[:, :-1] + c * self.ch2[:, 1:]
-        fh = (a * self.chx[:, :-1] + c * self.chx[:, 1:]) * self.fh
-        a = wv[:-1, :]
-        c = 1.0 - wv[1:, :]
-        ev = a * self.cv2[:-1, :] + c * self.cv2[1:, :]
-        fv = (a * self.cvy[:-1, :] + c * self.cvy[1:, :]) * self.fv
-        rhs = np.zeros(self.shape)
-        rhs[:, :-1] += fh
-        rhs[:, 1:] -= fh
-        rhs[:-1, :] += fv
-        rhs[1:, :] -= fv
-        edge_w = np.concatenate([eh[self.vh], ev[self.vv]])
+        edge_w = np.empty(self.n_edges)
+        rhs = np.empty(self.shape)
+        _kernels().for_rows(rhs.size).grid_normal_equations(
+            wh, wv, self.ch2, self.cv2, self.chx, self.cvy, self.fh, self.fv, self.edge_index_h, self.edge_index_v,
+            edge_w, rhs,
+        )
         return edge_w, rhs.ravel()[self.flat]
 
 
@@ -393,14 +379,11 @@ def _build_problem(
     )
 
 
-def _sigmoid(x: np.ndarray, k: float) -> np.ndarray:
-    """Stable logistic 1 / (1 + exp(-k x))."""
-    return 0.5 + 0.5 * np.tanh(0.5 * k * x)
+def _kernels():
+    """The numba kernels (recon.bini_kernels), imported on first use: numba is slow to import."""
+    from recon import bini_kernels
 
-
-def _dot(a: np.ndarray, b: np.ndarray) -> float:
-    # einsum avoids multi-threaded BLAS calls, which are slow for vectors on a busy machine
-    return float(np.einsum("i,i->", a, b))
+    return bini_kernels
 
 
 # --------------------------------------------------------------------------------------------
@@ -486,14 +469,27 @@ class _GraphMatrix:
 
     def edge_sums(self, w: np.ndarray) -> np.ndarray:
         """Sum of the incident edge weights per node."""
-        return np.bincount(self.ei, w, self.n) + np.bincount(self.ej, w, self.n)
+        out = np.empty(self.n)
+        self.kernels.row_edge_sums(self.indptr, self.gather, self.ei.size, np.ascontiguousarray(w, np.float64), out)
+        return out
 
     def set(self, w: np.ndarray, mass: np.ndarray, sums: np.ndarray | None = None) -> None:
         D = mass + (self.edge_sums(w) if sums is None else sums)
-        vals = np.concatenate([-w, D]).astype(self.dtype, copy=False)
-        np.take(vals, self.gather, out=self.data)  # in place: A, A_red and A_black share it
+        # in place: the CSR matrix A shares `data`
+        self.kernels.fill_values(self.gather, self.ei.size, w.astype(self.dtype, copy=False), D.astype(self.dtype), self.data)
         self.diag[:] = D
         self.inv_diag[:] = 1.0 / np.maximum(D, 1e-300)
+
+    def matvec(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        out = np.empty(self.n, self.dtype) if out is None else out
+        self.kernels.csr_matvec(self.indptr, self.indices, self.data, x, out)
+        return out
+
+    def jacobi(self, b: np.ndarray, x: np.ndarray, rows: slice, tmp: np.ndarray, in_place: bool) -> None:
+        """x_i += inv_diag_i (b_i - A_i x) for the rows in `rows`, from the old x (see
+        bini_kernels.jacobi_rows)."""
+        self.kernels.jacobi_rows(self.indptr, self.indices, self.data, self.inv_diag, b, x, rows.start, rows.stop, tmp,
+                               in_place)
 
     def copy_values(self, other: "_GraphMatrix") -> None:
         """Take the values of a matrix with the same pattern (e.g. its float64 twin)."""
@@ -502,24 +498,22 @@ class _GraphMatrix:
         np.copyto(self.inv_diag, other.inv_diag, casting="same_kind")
 
     def _views(self, dtype) -> None:
-        """Allocate the values and the CSR matrices A, A_red (red rows), A_black that share them."""
-        import scipy.sparse as sp
-
-        n, nr = self.n, self.n_red
+        """Allocate the values; index arrays become unsigned (for the kernels)."""
+        n = self.n
         self.dtype = dtype
+        self.kernels = _kernels().for_rows(n)
+        self.indptr, self.indices = _kernels().unsigned(self.indptr), _kernels().unsigned(self.indices)
         self.data = np.zeros(self.gather.size, dtype)
-        cut = int(self.indptr[nr])
-        parts = (
-            ("A", slice(None), self.indices, self.indptr, n),
-            ("A_red", slice(0, cut), self.indices[:cut], self.indptr[: nr + 1], nr),
-            ("A_black", slice(cut, None), self.indices[cut:], self.indptr[nr:] - cut, n - nr),
-        )
-        for name, sl, indices, indptr, rows in parts:
-            M = sp.csr_matrix((self.data[sl].copy(), indices, indptr), shape=(rows, n))
-            M.data = self.data[sl]  # assign the view after construction (scipy may copy views)
-            setattr(self, name, M)
         self.diag = np.zeros(n, dtype)
         self.inv_diag = np.zeros(n, dtype)
+
+    @property
+    def A(self):
+        """The matrix as a SciPy CSR matrix (index copies: for small levels)."""
+        import scipy.sparse as sp
+
+        return sp.csr_matrix((self.data, self.indices.astype(np.int64), self.indptr.astype(np.int64)),
+                             shape=(self.n, self.n))
 
     def twin(self, dtype) -> "_GraphMatrix":
         """A matrix with the same pattern (shared index arrays) and its own values of `dtype`."""
@@ -542,12 +536,16 @@ class _Level:
     mat: _GraphMatrix
     coords: tuple  # (rows, cols) block coordinates of the nodes
     P: Any = None  # prolongation CSR (n, n_coarse), None on the coarsest level
-    R: Any = None  # restriction P^T
-    R_red: Any = None  # restriction of the red rows only (fine level, bipartite)
+    restrict: Any = None  # restriction P^T: CSR (indptr, indices) with unit values
+    restrict_red: Any = None  # restriction of the red rows only (fine level, bipartite)
     edge_sorted: np.ndarray | None = None  # edges between aggregates, grouped by coarse edge
     edge_starts: np.ndarray | None = None  # start of each coarse edge's group
     kept: np.ndarray | None = None  # nodes that belong to an aggregate
     agg_kept: np.ndarray | None = None  # their aggregate
+    agg: np.ndarray | None = None  # aggregate of every node, -1 for nodes left to the smoother
+    x: np.ndarray | None = None  # work vectors of the V-cycle
+    tmp: np.ndarray | None = None
+    coarse_b: np.ndarray | None = None
 
 
 class _AggregationMG:
@@ -681,9 +679,12 @@ class _AggregationMG:
             indptr = np.zeros(n + 1, np.int64)
             np.cumsum(agg >= 0, out=indptr[1:])
             P = sp.csr_matrix((np.ones(kept.size, np.float32), agg[kept], indptr), shape=(n, nc))
-            L.P, L.R = P, P.T.tocsr()
+            L.P, L.agg = P, agg
+            R = P.T.tocsr()
+            L.restrict = (_kernels().unsigned(R.indptr), _kernels().unsigned(R.indices))
             if len(levels) == 1:
-                L.R_red = P[: mat.n_red].T.tocsr()
+                R = P[: mat.n_red].T.tocsr()
+                L.restrict_red = (_kernels().unsigned(R.indptr), _kernels().unsigned(R.indices))
             L.edge_sorted, L.edge_starts, L.kept, L.agg_kept = ok[order], starts, kept, agg[kept]
             coarse = _GraphMatrix(nc, n_red, uniq // nc, uniq % nc, np.float32, sorted_upper=True)
             levels.append(_Level(coarse, ccoords))
@@ -719,77 +720,92 @@ class _AggregationMG:
 
     # -- application ---------------------------------------------------------------------
     def _cycle(self, depth: int, b: np.ndarray) -> np.ndarray:
+        """One V-cycle from x = 0 on level `depth`; returns the level's work vector x (valid
+        until the next cycle on that level)."""
         L = self.levels[depth]
-        if L.P is None:
-            if self.lu is not None:
-                return self.lu.solve(b.astype(np.float64)).astype(np.float32)
-            return self._smooth_only(L.mat, b)
         mat = L.mat
-        nr = mat.n_red
-        iD = mat.inv_diag
-        x = np.zeros_like(b)
-        # pre-smoothing: red then black
-        np.multiply(b[:nr], iD[:nr], out=x[:nr])
-        x[nr:] += iD[nr:] * (b[nr:] - mat.A_black @ x)
+        if L.P is None and self.lu is not None:
+            return self.lu.solve(b.astype(np.float64)).astype(np.float32)
+        if L.x is None:
+            L.x = np.zeros(mat.n, np.float32)
+            L.tmp = np.zeros(max(mat.n_red, mat.n - mat.n_red), np.float32)
+        if L.P is None:
+            return self._smooth_only(L, b)
+        K = mat.kernels
+        n, nr = mat.n, mat.n_red
+        red, black = slice(0, nr), slice(nr, n)
+        # red-black Jacobi among same-colour nodes; on the fine pixel grid (bipartite) in place
+        bipartite = L.restrict_red is not None
+        x = L.x
+        # pre-smoothing: red then black (the first sweep from x = 0 in one pass)
+        K.red_black_from_zero(mat.indptr, mat.indices, mat.data, mat.inv_diag, b, x, nr)
         for _ in range(self.sweeps - 1):
-            x[:nr] += iD[:nr] * (b[:nr] - mat.A_red @ x)
-            x[nr:] += iD[nr:] * (b[nr:] - mat.A_black @ x)
-        if L.R_red is not None:
-            # fine pixel grid: bipartite, so the black residual is exactly zero here
-            coarse_b = L.R_red @ (b[:nr] - mat.A_red @ x)
-        else:
-            coarse_b = L.R @ (b - mat.A @ x)
-        x += L.P @ self._cycle(depth + 1, coarse_b)
+            mat.jacobi(b, x, red, L.tmp, bipartite)
+            mat.jacobi(b, x, black, L.tmp, bipartite)
+        coarse_n = self.levels[depth + 1].mat.n
+        if L.coarse_b is None:
+            L.coarse_b = np.zeros(coarse_n, np.float32)
+        # on the fine pixel grid the black residual is exactly zero here: restrict the red one
+        r_ptr, r_idx = L.restrict_red if bipartite else L.restrict
+        K.restrict_residual(r_ptr, r_idx, mat.indptr, mat.indices, mat.data, b, x, L.coarse_b)
+        K.prolong_add(L.agg, self._cycle(depth + 1, L.coarse_b), x)
         # post-smoothing: black then red (the adjoint order keeps the cycle symmetric)
         for _ in range(self.sweeps):
-            x[nr:] += iD[nr:] * (b[nr:] - mat.A_black @ x)
-            x[:nr] += iD[:nr] * (b[:nr] - mat.A_red @ x)
+            mat.jacobi(b, x, black, L.tmp, bipartite)
+            mat.jacobi(b, x, red, L.tmp, bipartite)
         return x
 
     @staticmethod
-    def _smooth_only(mat: _GraphMatrix, b: np.ndarray, sweeps: int = 4) -> np.ndarray:
-        nr, iD = mat.n_red, mat.inv_diag
-        x = np.zeros_like(b)
+    def _smooth_only(L: "_Level", b: np.ndarray, sweeps: int = 4) -> np.ndarray:
+        mat, x = L.mat, L.x
+        red, black = slice(0, mat.n_red), slice(mat.n_red, mat.n)
+        x[:] = 0.0
         for _ in range(sweeps):
-            x[:nr] += iD[:nr] * (b[:nr] - mat.A_red @ x)
-            x[nr:] += iD[nr:] * (b[nr:] - mat.A_black @ x)
+            mat.jacobi(b, x, red, L.tmp, False)
+            mat.jacobi(b, x, black, L.tmp, False)
         for _ in range(sweeps):
-            x[nr:] += iD[nr:] * (b[nr:] - mat.A_black @ x)
-            x[:nr] += iD[:nr] * (b[:nr] - mat.A_red @ x)
+            mat.jacobi(b, x, black, L.tmp, False)
+            mat.jacobi(b, x, red, L.tmp, False)
         return x
 
-    def __call__(self, r: np.ndarray) -> np.ndarray:
-        return self._cycle(0, r.astype(np.float32)).astype(np.float64)
+    def apply32(self, r32: np.ndarray) -> np.ndarray:
+        """Preconditioned residual (float32, a work vector) of a float32 residual."""
+        return self._cycle(0, r32)
 
 
-def _pcg(matvec, b, x0, precond, rtol, maxiter, flexible=False) -> tuple[np.ndarray, int]:
-    """Preconditioned CG; stops when |b - A x| <= rtol |b| (SciPy's rule). `flexible` uses the
-    Polak-Ribiere update, which tolerates a slightly inexact (float32) preconditioner."""
+def _pcg(A: _GraphMatrix, b, x0, precond, rtol, maxiter) -> tuple[np.ndarray, int]:
+    """Preconditioned CG on the float64 graph matrix A; stops when |b - A x| <= rtol |b|
+    (SciPy's rule). `precond` is an _AggregationMG (applied in float32) or a float64 callable."""
+    K = A.kernels
+    mg = precond if isinstance(precond, _AggregationMG) else None
     x = x0.copy()
-    r = b - matvec(x)
-    threshold2 = rtol * rtol * _dot(b, b)
-    if _dot(r, r) <= threshold2:
+    Ap = np.empty_like(b)
+    r = b - A.matvec(x, Ap)
+    r32 = r.astype(np.float32)
+    threshold2 = rtol * rtol * K.dot(b, b)
+    if K.dot(r, r) <= threshold2:
         return x, 0
-    z = precond(r)
+    z = np.empty_like(b)
+
+    def apply() -> float:
+        """z = M r; returns r . z."""
+        if mg is not None:
+            return K.widen_dot(mg.apply32(r32), r, z)
+        z[:] = precond(r)
+        return K.dot(r, z)
+
+    rz = apply()
     p = z.copy()
-    rz = _dot(r, z)
     for it in range(1, maxiter + 1):
-        Ap = matvec(p)
-        pAp = _dot(p, Ap)
+        pAp = K.csr_matvec_dot(A.indptr, A.indices, A.data, p, Ap)
         if not pAp > 0 or not rz > 0:
             logger.debug("BiNI: CG breakdown at iteration %d", it)
             return x, it
         alpha = rz / pAp
-        x += alpha * p
-        r_old = r.copy() if flexible else None
-        r -= alpha * Ap
-        if _dot(r, r) <= threshold2:
+        if K.cg_step(x, r, p, Ap, alpha, r32) <= threshold2:
             return x, it
-        z = precond(r)
-        rz_new = _dot(r, z)
-        beta = (rz_new - _dot(r_old, z)) / rz if flexible else rz_new / rz
-        p *= beta
-        p += z
+        rz_new = apply()
+        K.cg_direction(p, z, rz_new / rz)
         rz = rz_new
     return x, maxiter
 
@@ -891,7 +907,7 @@ def integrate_detailed(
             inv_d = 1.0 / np.maximum(fine.diag, 1e-5)
             precond = lambda r: inv_d * r  # noqa: E731
         t1 = time.perf_counter()
-        z, n_cg = _pcg(fine.A.dot, b, z, precond, cg_tol, int(cg_max_iter))
+        z, n_cg = _pcg(fine, b, z, precond, cg_tol, int(cg_max_iter))
         t2 = time.perf_counter()
         t_setup += t1 - t0
         t_solve += t2 - t1
