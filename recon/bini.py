@@ -166,30 +166,18 @@ class _Grid:
         self.fh = self.vh.astype(np.float64)
         self.fv = self.vv.astype(np.float64)
         self.ch, self.cv = ch, cv
-        self.ch2, self.cv2 = ch * ch, cv * cv
-        self.chx, self.cvy = ch * nx, cv * ny
         self.nx, self.ny = nx, ny
-        self.nx2, self.ny2 = nx * nx, ny * ny
-        right = np.zeros_like(good)
-        right[:, :-1] = self.vh
-        left = np.zeros_like(good)
-        left[:, 1:] = self.vh
-        down = np.zeros_like(good)
-        down[:-1, :] = self.vv
-        up = np.zeros_like(good)
-        up[1:, :] = self.vv
-        # rows of the stacked system whose neighbour is missing (their residual is just -g)
-        self.no_right = (good & ~right).astype(np.float64) * self.nx2
-        self.no_left = (good & ~left).astype(np.float64) * self.nx2
-        self.no_down = (good & ~down).astype(np.float64) * self.ny2
-        self.no_up = (good & ~up).astype(np.float64) * self.ny2
-
+        self.good = good
+        # 0.5 |b|^2 with b = -[g; g] over both one-sided blocks of each axis
+        self.initial_energy = float(np.einsum("ij,ij->", nx, nx) + np.einsum("ij,ij->", ny, ny))
         # edge ids on the grid (solver edge order: horizontal then vertical, row-major; -1 = none)
-        self.edge_index_h = np.full(self.vh.shape, -1, np.int64)
-        self.edge_index_h[self.vh] = np.arange(int(self.vh.sum()))
-        self.edge_index_v = np.full(self.vv.shape, -1, np.int64)
-        self.edge_index_v[self.vv] = int(self.vh.sum()) + np.arange(int(self.vv.sum()))
-        self.n_edges = int(self.vh.sum() + self.vv.sum())
+        n_h = int(self.vh.sum())
+        self.n_edges = n_h + int(self.vv.sum())
+        index_type = np.int32 if self.n_edges < 2**31 else np.int64
+        self.edge_index_h = np.full(self.vh.shape, -1, index_type)
+        self.edge_index_h[self.vh] = np.arange(n_h)
+        self.edge_index_v = np.full(self.vv.shape, -1, index_type)
+        self.edge_index_v[self.vv] = n_h + np.arange(self.n_edges - n_h)
 
     def to_grid(self, values: np.ndarray) -> np.ndarray:
         out = np.zeros(self.shape)
@@ -210,8 +198,7 @@ class _Grid:
         """sum_j w_j (A_j z - b_j)^2 over the four one-sided blocks; rows with a missing neighbour
         add w g^2 (as in the reference's stacked formulation)."""
         return float(_kernels().for_rows(self.fh.size).grid_energy(
-            wh, wv, dzh, dzv, self.ch, self.cv, self.nx, self.ny, self.fh, self.fv,
-            self.no_right, self.no_left, self.no_down, self.no_up,
+            wh, wv, dzh, dzv, self.ch, self.cv, self.nx, self.ny, self.fh, self.fv, self.good,
         ))
 
     def normal_equations(self, wh, wv):
@@ -220,7 +207,7 @@ class _Grid:
         edge_w = np.empty(self.n_edges)
         rhs = np.empty(self.shape)
         _kernels().for_rows(rhs.size).grid_normal_equations(
-            wh, wv, self.ch2, self.cv2, self.chx, self.cvy, self.fh, self.fv, self.edge_index_h, self.edge_index_v,
+            wh, wv, self.ch, self.cv, self.nx, self.ny, self.fh, self.fv, self.edge_index_h, self.edge_index_v,
             edge_w, rhs,
         )
         return edge_w, rhs.ravel()[self.flat]
@@ -502,7 +489,8 @@ class _GraphMatrix:
         n = self.n
         self.dtype = dtype
         self.kernels = _kernels().for_rows(n)
-        self.indptr, self.indices = _kernels().unsigned(self.indptr), _kernels().unsigned(self.indices)
+        unsigned = _kernels().unsigned
+        self.indptr, self.indices, self.gather = unsigned(self.indptr), unsigned(self.indices), unsigned(self.gather)
         self.data = np.zeros(self.gather.size, dtype)
         self.diag = np.zeros(n, dtype)
         self.inv_diag = np.zeros(n, dtype)
@@ -883,8 +871,7 @@ def integrate_detailed(
     z = np.zeros(n)
     wh = np.full(G.shape, 0.5)
     wv = np.full(G.shape, 0.5)
-    # 0.5 |b|^2 with b = -[g; g] over both one-sided blocks of each axis
-    energy = float(G.nx2.sum() + G.ny2.sum())
+    energy = G.initial_energy
     energies = [energy]
     cg_iters: list[int] = []
     converged = False
@@ -947,6 +934,26 @@ def integrate_detailed(
     return BiniResult(
         depth, P.mask, wu_map, wv_map, energies, cg_iters, it, converged, P.perspective, use_prior, seconds, info
     )
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's on-disk cache) every kernel `integrate` uses, serial and
+    parallel, on a small sphere; returns the seconds it took. The first call on a machine
+    compiles (~15-20 s of CPU); later processes load the cache (~1 s). For install scripts."""
+    t0 = time.perf_counter()
+    size = 200  # > bini_kernels.PARALLEL_MIN_ROWS pixels: the fine level runs the parallel kernels
+    cam = Intrinsics.centred(1.2 * size, size, size)
+    rays = cam.pixel_rays()
+    centre = np.array([0.0, 0.0, 3.0])
+    a = (rays**2).sum(-1)
+    b = -2.0 * rays @ centre
+    disc = b * b - 4.0 * a * (centre @ centre - 1.0)
+    mask = disc > 0
+    t = np.where(mask, (-b - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * a), 3.0)
+    normals = rays * t[..., None] - centre
+    normals[~mask] = (0.0, 0.0, -1.0)
+    integrate(normals, None, cam, depth_prior=np.where(mask, t, 4.0), max_iter=3)
+    return time.perf_counter() - t0
 
 
 def auto_lambda(P: "_Problem") -> float:

@@ -215,32 +215,53 @@ def grid_weights(zg, ch, cv, fh, fv, k, wh, wv, dzh, dzv):
             wv[r, c] = _sigmoid(ab * ab - af * af, k)
 
 
-def grid_energy(wh, wv, dzh, dzv, ch, cv, nx, ny, fh, fv, no_right, no_left, no_down, no_up):
-    """sum_j w_j (A_j z - b_j)^2 over the four one-sided blocks; see recon.bini._Grid.energy."""
+@njit(cache=True)
+def _energy_row(r, wh, wv, dzh, dzv, ch, cv, nx, ny, fh, fv, good):
     H, W = wh.shape
+    s = 0.0
+    for c in range(W):
+        if not good[r, c]:
+            continue
+        right = c + 1 < W and fh[r, c] != 0.0
+        left = c > 0 and fh[r, c - 1] != 0.0
+        down = r + 1 < H and fv[r, c] != 0.0
+        up = r > 0 and fv[r - 1, c] != 0.0
+        if right:
+            d = dzh[r, c]
+            rf = ch[r, c] * d + nx[r, c]
+            rb = ch[r, c + 1] * d + nx[r, c + 1]
+            s += wh[r, c] * rf * rf + (1.0 - wh[r, c + 1]) * rb * rb
+        if down:
+            d = dzv[r, c]
+            rf = cv[r, c] * d + ny[r, c]
+            rb = cv[r + 1, c] * d + ny[r + 1, c]
+            s += wv[r, c] * rf * rf + (1.0 - wv[r + 1, c]) * rb * rb
+        gx2 = nx[r, c] * nx[r, c]
+        gy2 = ny[r, c] * ny[r, c]
+        if not right:
+            s += wh[r, c] * gx2
+        if not left:
+            s += (1.0 - wh[r, c]) * gx2
+        if not down:
+            s += wv[r, c] * gy2
+        if not up:
+            s += (1.0 - wv[r, c]) * gy2
+    return s
+
+
+def grid_energy(wh, wv, dzh, dzv, ch, cv, nx, ny, fh, fv, good):
+    """sum_j w_j (A_j z - b_j)^2 over the four one-sided blocks (rows with a missing neighbour
+    add w g^2); see recon.bini._Grid.energy."""
     e = 0.0
-    for r in prange(H):
-        s = 0.0
-        for c in range(W):
-            if c + 1 < W and fh[r, c] != 0.0:
-                d = dzh[r, c]
-                rf = ch[r, c] * d + nx[r, c]
-                rb = ch[r, c + 1] * d + nx[r, c + 1]
-                s += fh[r, c] * (wh[r, c] * rf * rf + (1.0 - wh[r, c + 1]) * rb * rb)
-            if r + 1 < H and fv[r, c] != 0.0:
-                d = dzv[r, c]
-                rf = cv[r, c] * d + ny[r, c]
-                rb = cv[r + 1, c] * d + ny[r + 1, c]
-                s += fv[r, c] * (wv[r, c] * rf * rf + (1.0 - wv[r + 1, c]) * rb * rb)
-            s += wh[r, c] * no_right[r, c] + (1.0 - wh[r, c]) * no_left[r, c]
-            s += wv[r, c] * no_down[r, c] + (1.0 - wv[r, c]) * no_up[r, c]
-        e += s
+    for r in prange(wh.shape[0]):
+        e += _energy_row(r, wh, wv, dzh, dzv, ch, cv, nx, ny, fh, fv, good)
     return e
 
 
-def grid_normal_equations(wh, wv, ch2, cv2, chx, cvy, fh, fv, edge_index_h, edge_index_v, edge_w, rhs_grid):
+def grid_normal_equations(wh, wv, ch, cv, nx, ny, fh, fv, edge_index_h, edge_index_v, edge_w, rhs_grid):
     """Edge weights (written at edge_index_h / edge_index_v, -1 = no edge) and the right-hand
-    side on the grid of A^T W A z = A^T W b; see recon.bini._Grid.normal_equations."""
+    side on the grid of A^T W A z = A^T W b; see recon.bini._Grid.normal_equations. Per edge
+    p -> q: weight w+_p c_p^2 + w-_q c_q^2, right-hand side +-(w+_p c_p g_p + w-_q c_q g_q)."""
     H, W = wh.shape
     for r in prange(H):
         for c in range(W):
@@ -250,23 +271,23 @@ def grid_normal_equations(wh, wv, ch2, cv2, chx, cvy, fh, fv, edge_index_h, edge
                 b = 1.0 - wh[r, c + 1]
                 e = edge_index_h[r, c]
                 if e >= 0:
-                    edge_w[e] = a * ch2[r, c] + b * ch2[r, c + 1]
-                acc += (a * chx[r, c] + b * chx[r, c + 1]) * fh[r, c]
+                    edge_w[e] = a * (ch[r, c] * ch[r, c]) + b * (ch[r, c + 1] * ch[r, c + 1])
+                acc += (a * (ch[r, c] * nx[r, c]) + b * (ch[r, c + 1] * nx[r, c + 1])) * fh[r, c]
             if c > 0:
                 a = wh[r, c - 1]
                 b = 1.0 - wh[r, c]
-                acc -= (a * chx[r, c - 1] + b * chx[r, c]) * fh[r, c - 1]
+                acc -= (a * (ch[r, c - 1] * nx[r, c - 1]) + b * (ch[r, c] * nx[r, c])) * fh[r, c - 1]
             if r + 1 < H:
                 a = wv[r, c]
                 b = 1.0 - wv[r + 1, c]
                 e = edge_index_v[r, c]
                 if e >= 0:
-                    edge_w[e] = a * cv2[r, c] + b * cv2[r + 1, c]
-                acc += (a * cvy[r, c] + b * cvy[r + 1, c]) * fv[r, c]
+                    edge_w[e] = a * (cv[r, c] * cv[r, c]) + b * (cv[r + 1, c] * cv[r + 1, c])
+                acc += (a * (cv[r, c] * ny[r, c]) + b * (cv[r + 1, c] * ny[r + 1, c])) * fv[r, c]
             if r > 0:
                 a = wv[r - 1, c]
                 b = 1.0 - wv[r, c]
-                acc -= (a * cvy[r - 1, c] + b * cvy[r, c]) * fv[r - 1, c]
+                acc -= (a * (cv[r - 1, c] * ny[r - 1, c]) + b * (cv[r, c] * ny[r, c])) * fv[r - 1, c]
             rhs_grid[r, c] = acc
 
 
@@ -294,6 +315,8 @@ serial = types.SimpleNamespace(**{fn.__name__: njit(cache=True)(_renamed(fn, "_s
 
 def unsigned(index: np.ndarray) -> np.ndarray:
     """Index array as unsigned integers (see the module docstring)."""
+    if index.dtype in (np.uint32, np.uint64):
+        return index
     return index.astype(np.uint32 if index.size == 0 or int(index.max()) < 2**32 else np.uint64)
 
 
