@@ -17,9 +17,12 @@ The confidence is low (< 0.2) when fewer than two orthogonal directions are foun
 
 from __future__ import annotations
 
+import copy
+import hashlib
 import itertools
 import logging
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -389,7 +392,29 @@ def calibrate_vanishing(
     return result
 
 
+#: Results of recent `_calibrate_gray` calls by content (image bytes, options): the multi-view
+#: calibration and calib.auto's cross-check both run it on the same working image; it is
+#: deterministic (seeded RANSAC), so a repeat returns a copy of the first result.
+_RESULT_CACHE: OrderedDict[tuple, VanishingResult] = OrderedDict()
+_RESULT_CACHE_SIZE = 32
+
+
 def _calibrate_gray(gray: np.ndarray, opt: VanishingOptions, estimate_pp: bool | None) -> VanishingResult:
+    """`_calibrate_gray_uncached`, memoised on the image content and the options."""
+    gray = np.ascontiguousarray(gray)
+    digest = hashlib.blake2b(gray.tobytes(), digest_size=16).digest()
+    key = (digest, gray.shape, gray.dtype.str, repr(opt), estimate_pp)
+    if key in _RESULT_CACHE:
+        _RESULT_CACHE.move_to_end(key)
+        return copy.deepcopy(_RESULT_CACHE[key])
+    result = _calibrate_gray_uncached(gray, opt, estimate_pp)
+    _RESULT_CACHE[key] = copy.deepcopy(result)
+    while len(_RESULT_CACHE) > _RESULT_CACHE_SIZE:
+        _RESULT_CACHE.popitem(last=False)
+    return result
+
+
+def _calibrate_gray_uncached(gray: np.ndarray, opt: VanishingOptions, estimate_pp: bool | None) -> VanishingResult:
     h, w = gray.shape
     seg = detect_segments(gray, opt.min_segment_length, opt.max_segments)
     notes: list[str] = []

@@ -138,3 +138,29 @@ def test_herzjesu_median_focal_error(shared_datasets):
         assert res.intrinsics is not None
         errors.append(intrinsics_errors(res.intrinsics, view.intrinsics).e_f)
     assert np.median(errors) <= 0.10
+
+
+def test_repeat_on_the_same_image_reuses_the_result():
+    """The multi-view calibration and calib.auto's cross-check run the same fit on the same
+    working image: the second call is a copy of the first (identical numbers, independent
+    objects), a different image or option is computed afresh."""
+    import time
+
+    from calib import vanishing
+
+    cam = Intrinsics(900.0, 900.0, 399.5, 299.5, 800, 600)
+    img = render_manhattan(cam, so3_exp(np.array([0.25, 0.6, 0.05])), axes=(0, 2), n=120)
+    vanishing._RESULT_CACHE.clear()
+    t0 = time.perf_counter()
+    first = calibrate_vanishing(img, max_side=400)
+    t1 = time.perf_counter()
+    again = calibrate_vanishing(img, max_side=400)
+    t2 = time.perf_counter()
+    assert again.intrinsics == first.intrinsics and again.confidence == first.confidence
+    assert np.array_equal(again.vanishing_points, first.vanishing_points)
+    assert again is not first and again.vanishing_points is not first.vanishing_points
+    assert t2 - t1 < 0.5 * (t1 - t0)
+    # full-size answers are rescaled on each call, from an untouched cached working result
+    assert again.intrinsics.width == 800
+    other = calibrate_vanishing(img, max_side=400, estimate_principal_point=False)
+    assert len(vanishing._RESULT_CACHE) == 2 and other.intrinsics is not None
