@@ -29,7 +29,10 @@ red-black Gauss-Seidel smoothing; float32), instead of the reference's Jacobi. T
 is the same, so the IRLS trajectory is close to the reference's (tests compare against a plain
 SciPy implementation: benchmarks/bench_bini.py). `solver="jacobi"` gives Jacobi-preconditioned
 CG (slow, for comparisons). All linear algebra on the unknowns is float64 except inside the
-preconditioner.
+preconditioner. The per-pixel IRLS terms, the CG vector updates and the V-cycle (products,
+red-black sweeps, transfers) run in numba kernels (recon.bini_kernels, imported on first use,
+multithreaded on levels of >= 32k nodes, compiled once per machine and cached on disk; see
+`warm_up`); the aggregation set-up is NumPy/SciPy.
 
 Output: depth (H, W) float64, NaN outside the (effective) mask; see `integrate`.
 """
