@@ -102,7 +102,8 @@ def write_reconstruction(out: str | Path, result, mesh: str = "bini", seed: int 
                          write_json=None) -> dict[str, Any]:
     """Write every file of a Reconstruction into the existing folder `out` (no report).
 
-    Returns {"num_points", "mesh" (what the mesh step did), "timings"}. `write_json(path, data)`
+    Returns {"num_points", "mesh" (what the mesh step did), "timings" (write_points_colmap_s,
+    mesh_s)}. `write_json(path, data)`
     writes JSON (default: an atomic writer)."""
     from recon.colmap import scene_to_reconstruction, write_colmap_model
     from recon.io import cameras_json, write_depth, write_glb, write_ply
@@ -144,4 +145,7 @@ def write_reconstruction(out: str | Path, result, mesh: str = "bini", seed: int 
     sub = np.random.default_rng(0).choice(len(pts), min(len(pts), GLB_MAX_POINTS), replace=False) if len(pts) else []
     write_glb(out / "scene.glb", pts[sub] if len(pts) else pts, cols[sub] if len(pts) else cols, cams)
     timings = {"write_points_colmap_s": time.perf_counter() - t0}
-    return {"num_points": int(len(pts)), "mesh": write_mesh(out, result, mesh), "timings": timings}
+    t1 = time.perf_counter()
+    mesh_info = write_mesh(out, result, mesh)
+    timings["mesh_s"] = time.perf_counter() - t1
+    return {"num_points": int(len(pts)), "mesh": mesh_info, "timings": timings}
