@@ -56,7 +56,7 @@ def stair_scene(size=96, f=100.0, y0=1.2, z0=2.0, tread=0.35, riser=0.2, steps=5
     All treads lie below the camera, so the surface is continuous (creases, no jumps)."""
     cam = Intrinsics.centred(f, size, size)
     rays = cam.pixel_rays()
-    x, y = rays[..., 0], rays[..., 1]
+    y = rays[..., 1]
     depth = np.full((size, size), np.nan)
     normals = np.zeros((size, size, 3))
     for i in range(steps):
