@@ -8,7 +8,7 @@ from PIL import Image
 
 from calib.camera import Intrinsics
 from depth.metrics import depth_metrics
-from pipelines import bench_depth
+from pipelines import bench_depth, depth_bench
 from pipelines.bench_depth import ROW_KEYS, main
 
 
@@ -73,7 +73,7 @@ def test_recon_source_reports_scale_only_without_metric_scale(tmp_path, monkeypa
         np.save(out / "depth" / "a.npy", 0.5 * gts["a.png"][::2, ::2])  # only view a reconstructed
         return 0
 
-    monkeypatch.setattr(bench_depth, "run_recon", fake_recon)
+    monkeypatch.setattr(depth_bench, "run_recon", fake_recon)
     out = tmp_path / "rows.json"
     assert main([str(scene), "--source", "recon", "--json", str(out), "-q"]) == 0
     rows = json.loads(out.read_text())
@@ -87,7 +87,7 @@ def test_recon_source_reports_scale_only_without_metric_scale(tmp_path, monkeypa
     def failed(scene_dir, out, args):
         return 2
 
-    monkeypatch.setattr(bench_depth, "run_recon", failed)
+    monkeypatch.setattr(depth_bench, "run_recon", failed)
     assert main([str(scene), "--source", "recon", "--json", str(out), "-q"]) == 0
     rows = json.loads(out.read_text())
     assert rows[0]["pixels"] == 0 and rows[0]["abs_rel"] is None
