@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from calib.geometry import triangulate_observations
 from calib.multiview.initialise import camera_matrix
 from calib.multiview.options import MultiViewOptions
 from calib.multiview.prepare import Prepared
@@ -53,20 +54,17 @@ def consistency_score(prep: Prepared, rec: Reconstruction, R_M: np.ndarray | Non
         uv = rec.uv[idx]
         xn = np.column_stack([(uv[:, 0] - rec.c[cams, 0]) / rec.f[cams], (uv[:, 1] - rec.c[cams, 1]) / rec.f[cams]])
         P = np.concatenate([rec.R[cams], rec.t[cams][:, :, None]], axis=2)
-        A = np.zeros((tr.n_tracks, 4, 4))
-        rows1 = xn[:, 0:1] * P[:, 2] - P[:, 0]
-        rows2 = xn[:, 1:2] * P[:, 2] - P[:, 1]
-        np.add.at(A, tr.obs_track[idx], np.einsum("ki,kj->kij", rows1, rows1) + np.einsum("ki,kj->kij", rows2, rows2))
-        _, vecs = np.linalg.eigh(A[ok_track])
-        Xh = np.zeros((tr.n_tracks, 4))
-        Xh[ok_track] = vecs[:, :, 0]
-        w = Xh[:, 3]
-        X = Xh[:, :3] / np.where(np.abs(w) > 1e-12, w, 1e-12)[:, None]
+        order = np.argsort(tr.obs_track[idx], kind="stable")
+        sorted_tracks = tr.obs_track[idx][order]
+        starts = np.flatnonzero(np.diff(sorted_tracks)) + 1
+        groups = np.split(order, starts)  # the observations of each track
+        X = np.full((tr.n_tracks, 3), np.nan)  # NaN: at infinity (not explained)
+        X[sorted_tracks[np.r_[0, starts]]] = triangulate_observations([xn[g] for g in groups], [P[g] for g in groups])
         Xc = np.einsum("kij,kj->ki", rec.R[cams], X[tr.obs_track[idx]]) + rec.t[cams]
         z = Xc[:, 2]
         proj = Xc[:, :2] / np.where(z > 1e-12, z, 1e-12)[:, None] * rec.f[cams][:, None] + rec.c[cams]
         err = np.linalg.norm(proj - uv, axis=1)
-        err[z <= 0] = np.inf
+        err[~(z > 0) | ~np.isfinite(err)] = np.inf
         total += float(np.sum(np.minimum(err, tau) ** 2))
         explained = len(idx)
     total += (n_obs_all - explained) * tau**2
