@@ -333,3 +333,34 @@ def test_alignment_failure_falls_back_to_incremental_registration(tmp_path, monk
     assert rep["ground_truth"]["relative_distance"]["median_rel_dist_err"] < 0.03  # fused depth is sane
     # with --no-refine there is no fallback: a clear error
     assert main([str(scene), "-o", str(tmp_path / "o2"), "-q", "--no-refine"]) == 2
+
+
+def test_learned_depth_source_feeds_the_depth_generator(tmp_path, monkeypatch):
+    """`--pointmaps depth --depth dmcalib --weights W --base B`: every view's depth comes from
+    depth.estimate(source="dmcalib", ...) with the view's resolved intrinsics and the options
+    passed through (here a stand-in returning the true depth), and the scene stays metric."""
+    import depth
+    from depth.result import DepthResult
+
+    scene = write_scene(tmp_path / "s", n=3)
+    calls = []
+
+    stems = sorted(p.stem for p in (scene / "images").iterdir())  # the views, in input order
+
+    def fake_estimate(image, intrinsics, **kw):
+        calls.append(kw)
+        d = np.load(scene / "gt" / "depth" / f"{stems[len(calls) - 1]}.npy").astype(np.float32)
+        assert d.shape == np.asarray(image).shape[:2] == (intrinsics.height, intrinsics.width)
+        return DepthResult(d, d > 0, "dmcalib:stand-in", intrinsics)
+
+    monkeypatch.setattr(depth, "estimate", fake_estimate)
+    out = tmp_path / "out"
+    rc = main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--pointmaps", "depth", "--depth", "dmcalib",
+               "--weights", str(tmp_path / "w"), "--base", str(tmp_path / "b"), "--depth-domain", "indoor",
+               "--align-side", "160"])
+    assert rc == 0 and len(calls) == 3
+    assert {(c["source"], c["domain"], str(c["weights"]), str(c["base"])) for c in calls} == {
+        ("dmcalib", "indoor", str(tmp_path / "w"), str(tmp_path / "b"))}
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["units"] == "metres" and rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.2
+    assert rep["options"]["depth_source"] == "dmcalib"
