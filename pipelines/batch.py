@@ -342,6 +342,11 @@ class ModelActorPool:
     def num_actors(self) -> int:
         return len(self._actors) or 1
 
+    def targets(self) -> list[Any]:
+        """What tasks get to reach the model: the Ray actor handles (call `run.remote(...)`), or
+        the in-process ModelHost when serial."""
+        return list(self._actors) if self._actors else [self._local]
+
     def info(self) -> list[dict[str, Any]]:
         if self._local is not None:
             return [self._local.info()]

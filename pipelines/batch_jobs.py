@@ -12,6 +12,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pipelines._common import (
     UserError,
     write_json,
@@ -91,15 +93,71 @@ def scene_summary(report: dict[str, Any]) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------------
 # tasks (run inside the workers)
 # ------------------------------------------------------------------------------------------
-def recon_scene(scene_dir: str, out_dir: str, job_args: list[str], overwrite: bool) -> dict[str, Any]:
-    """`run_sparse_recon SCENE -o OUT JOB_ARGS` in this process -> the scene's summary fields."""
+def recon_scene(scene_dir: str, out_dir: str, job_args: list[str], overwrite: bool,
+                depth_target: Any = None) -> dict[str, Any]:
+    """`run_sparse_recon SCENE -o OUT JOB_ARGS` in this process -> the scene's summary fields.
+    depth_target: the shared depth-model actor (or in-process host) for `--depth dmcalib`."""
     from pipelines.run_sparse_recon import build_parser, options_from_args, run
 
     args = build_parser().parse_args([scene_dir, *job_args])
     opts = options_from_args(args)
     opts.progress = False
-    report = run(Path(scene_dir), Path(out_dir), opts, overwrite=overwrite)
+    model = None if depth_target is None else DepthModelClient(depth_target)
+    report = run(Path(scene_dir), Path(out_dir), opts, overwrite=overwrite, depth_model=model)
     return scene_summary(report)
+
+
+class LearnedDepth:
+    """Body of a long-lived depth-model actor for `--job recon -- --pointmaps depth --depth dmcalib`:
+    DM-Calib's depth model, loaded once per actor (one per GPU), estimating each scene's views as
+    one batch. Items are (RGB image, Intrinsics); returns their depth maps (metres)."""
+
+    def __init__(self, weights: Any, base: Any, dtype: str | None = None, device: str = "cpu"):
+        from depth.api import load_dmdepth
+
+        self.model = load_dmdepth(weights, base, device, dtype)
+
+    @classmethod
+    def from_pretrained(cls, **kwargs: Any) -> "LearnedDepth":
+        return cls(**kwargs)
+
+    def __call__(self, items: list[tuple[Any, Any]], domain: str = "outdoor") -> list[Any]:
+        results = self.model.estimate_batch([im for im, _ in items], [cam for _, cam in items], domain=domain)
+        return [r.depth for r in results]
+
+
+class DepthModelClient:
+    """What a reconstruction task sees of the shared depth model: `estimate_batch` (the interface
+    `recon.pipeline.estimate_depths` uses), sent to the actor (or the in-process host)."""
+
+    def __init__(self, target: Any):
+        self.target = target
+
+    def estimate_batch(self, images: list[Any], intrinsics: list[Any], domain: str = "outdoor") -> list[Any]:
+        from depth.result import DepthResult
+
+        items, kwargs = list(zip(images, intrinsics)), {"domain": domain}
+        if hasattr(self.target, "run") and hasattr(self.target.run, "remote"):
+            import ray
+
+            depths = ray.get(self.target.run.remote("__call__", items, kwargs))
+        else:
+            depths = self.target.run("__call__", items, kwargs)
+        return [DepthResult(np.asarray(d, np.float32), np.asarray(d) > 0, "dmcalib:shared model", cam)
+                for d, cam in zip(depths, intrinsics)]
+
+
+def learned_depth_pool(job_args: list[str], engine: EngineOptions, factory: str = "pipelines.batch_jobs:LearnedDepth"
+                       ) -> ModelActorPool | None:
+    """One depth-model actor per GPU (CPU actors without) when the recon job asks for
+    `--pointmaps depth --depth dmcalib`; None otherwise."""
+    from pipelines.run_sparse_recon import build_parser
+
+    args = build_parser().parse_args(["-", *job_args])
+    if args.pointmaps != "depth" or args.depth_source != "dmcalib":
+        return None
+    return ModelActorPool(factory, {"weights": args.dmcalib_weights, "base": args.dmcalib_base,
+                                    "dtype": args.dtype}, options=engine, batch_size=64)
 
 
 def _calibrate_call(paths: list[Path], job_args: list[str]):

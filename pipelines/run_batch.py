@@ -21,6 +21,7 @@ Exit status: 0 when every task succeeded, 1 when some failed (see the summary), 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 from pathlib import Path
@@ -45,6 +46,7 @@ from pipelines.batch_jobs import (  # noqa: F401 - the task bodies and summary, 
     calibrate_chunk,
     chunk_summary,
     find_scenes,
+    learned_depth_pool,
     output_complete,
     recon_scene,
     run_learned_calibration,
@@ -142,6 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def share_depth_model(tasks: list[Task], pool) -> None:
+    """Give every scene task one of the pool's depth-model targets (round robin)."""
+    targets = pool.targets()
+    for k, task in enumerate(tasks):
+        task.kwargs["depth_target"] = targets[k % len(targets)]
+
+
 def split_job_args(argv: list[str]) -> tuple[list[str], list[str]]:
     """argv before and after the first `--`."""
     if "--" in argv:
@@ -186,7 +195,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.job == "calibrate" and tasks and uses_learned_model(job_args):
         run = run_learned_calibration(tasks, job_args, engine, on_result)
     else:
-        run = run_tasks(tasks, engine, desc=args.job, on_result=on_result)
+        depth_pool = learned_depth_pool(job_args, engine) if args.job == "recon" and tasks else None
+        with depth_pool or contextlib.nullcontext():
+            if depth_pool is not None:
+                share_depth_model(tasks, depth_pool)
+            run = run_tasks(tasks, engine, desc=args.job, on_result=on_result)
     summary.finish(run)
     if args.job == "calibrate":
         _merge_intrinsics(out, names)

@@ -130,12 +130,14 @@ def options_from_args(args: argparse.Namespace) -> ReconOptions:
     )
 
 
-def run(scene_dir: Path, out: Path, opts: ReconOptions, overwrite: bool = False) -> dict[str, Any]:
-    """The whole command as a function: returns the report dict."""
+def run(scene_dir: Path, out: Path, opts: ReconOptions, overwrite: bool = False, depth_model: Any = None
+        ) -> dict[str, Any]:
+    """The whole command as a function: returns the report dict. depth_model: a loaded depth model
+    for `--depth dmcalib` (shared by the scenes of a batch)."""
     t_start = time.perf_counter()
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: output directory exists; pass --overwrite to replace it")
-    result, ignored = reconstruct_dir(scene_dir, opts)
+    result, ignored = reconstruct_dir(scene_dir, opts, depth_model)
     with atomic_output_dir(out, overwrite=overwrite) as tmp:
         rep = write_outputs(tmp, result, opts, Path(scene_dir), ignored)
         result.timings["total_s"] = time.perf_counter() - t_start

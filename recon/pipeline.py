@@ -389,14 +389,21 @@ def attach_depths(views: list[InputView], depth_dir: Path) -> None:
         v.depth = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
 
 
-def estimate_depths(views: list[InputView], opts: ReconOptions) -> None:
+def estimate_depths(views: list[InputView], opts: ReconOptions, model: Any = None) -> None:
     """Attach metric depth from a learned source (`opts.depth_source`, e.g. "dmcalib") to every
-    view, using the view's (already resolved) intrinsics."""
-    import depth
+    view, using the view's (already resolved) intrinsics. `model`: an already loaded depth model
+    (a `depth.dmdepth.DMDepth` or anything with its `estimate_batch(images, intrinsics, domain=)`),
+    e.g. one shared by many scenes; else `depth.estimate` loads (and caches) it."""
+    if model is not None:
+        results = model.estimate_batch([v.rgb for v in views], [v.intrinsics for v in views],
+                                       domain=opts.depth_domain)
+    else:
+        import depth
 
-    for v in views:
-        res = depth.estimate(v.rgb, v.intrinsics, source=opts.depth_source, weights=opts.dmcalib_weights,
-                             base=opts.dmcalib_base, device=opts.device, dtype=opts.dtype, domain=opts.depth_domain)
+        results = [depth.estimate(v.rgb, v.intrinsics, source=opts.depth_source, weights=opts.dmcalib_weights,
+                                  base=opts.dmcalib_base, device=opts.device, dtype=opts.dtype,
+                                  domain=opts.depth_domain) for v in views]
+    for v, res in zip(views, results):
         d = np.asarray(res.depth, np.float32)
         v.depth = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
 
@@ -802,7 +809,7 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
 
 
 def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,
-                options: ReconOptions | None = None) -> Reconstruction:
+                options: ReconOptions | None = None, depth_model: Any = None) -> Reconstruction:
     """The main job as a library call.
 
     images: image paths, (name, array) pairs, a {name: array} mapping, or (H, W, 3) arrays
@@ -812,6 +819,7 @@ def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,
     anchored by the known ones. options.intrinsics_file adds entries from an intrinsics.json.
     Returns a Reconstruction (poses camera-to-world, OpenCV axes; per-view intrinsics and their
     source; the pair graph with each pair's status; refinement statistics; timings).
+    depth_model: a loaded depth model for `options.depth_source` (see `estimate_depths`).
     ReconstructionError when fewer than two usable, related views remain.
     """
     from recon.refine import quiet_pycolmap
@@ -841,7 +849,7 @@ def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,
     t_calib = time.perf_counter() - t0
     if opts.pointmaps == "depth" and opts.depth_source is not None:
         t0 = time.perf_counter()
-        estimate_depths(views, opts)
+        estimate_depths(views, opts, depth_model)
         t_read += time.perf_counter() - t0
     result = reconstruct_views(views, opts, skipped)
     result.timings = {"read_s": t_read, "calibrate_s": t_calib, **result.timings}
@@ -849,7 +857,7 @@ def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,
     return result
 
 
-def reconstruct_dir(scene_dir: Path, opts: ReconOptions) -> tuple[Reconstruction, list[str]]:
+def reconstruct_dir(scene_dir: Path, opts: ReconOptions, depth_model: Any = None) -> tuple[Reconstruction, list[str]]:
     """Read SCENE_DIR (images directly or in images/, optional intrinsics.json) and reconstruct
     (no files written). Returns (result, names of ignored non-image files)."""
     scene_dir = Path(scene_dir)
@@ -863,6 +871,6 @@ def reconstruct_dir(scene_dir: Path, opts: ReconOptions) -> tuple[Reconstruction
         from dataclasses import replace
 
         opts = replace(opts, intrinsics_file=scene_dir / "intrinsics.json")
-    result = reconstruct(paths, options=opts)
+    result = reconstruct(paths, options=opts, depth_model=depth_model)
     result.info["num_input_images"] = len(paths)
     return result, ignored

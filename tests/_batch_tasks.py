@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 
@@ -58,3 +59,35 @@ def ray_cpus():
     start_ray(EngineOptions(workers=2, object_store_mb=256))
     yield 2
     ray.shutdown()
+
+
+class GroundTruthDepth:
+    """A stand-in for the learned depth model on an actor: `from_pretrained(weights=ROOT, ...)`
+    returns the true depth (ROOT/<scene>/gt/depth/<stem>.npy) of each image it is given, found by
+    the image's pixels, and logs each call's batch size into ROOT/calls/."""
+
+    def __init__(self, weights, base=None, dtype=None, device="cpu"):
+        from calib.image_io import read_image
+
+        self.root = Path(weights)
+        self.by_pixels = {}
+        for depth_file in sorted(self.root.glob("*/gt/depth/*.npy")):
+            scene = depth_file.parents[2]
+            image = next((scene / "images").glob(depth_file.stem + ".*"))
+            self.by_pixels[self._key(read_image(image).rgb)] = np.load(depth_file)
+
+    @staticmethod
+    def _key(rgb) -> str:
+        import hashlib
+
+        return hashlib.sha1(np.clip(np.round(np.asarray(rgb) * 255), 0, 255).astype(np.uint8).tobytes()).hexdigest()
+
+    @classmethod
+    def from_pretrained(cls, **kwargs):
+        return cls(**kwargs)
+
+    def __call__(self, items, domain="outdoor"):
+        (self.root / "calls").mkdir(exist_ok=True)
+        (self.root / "calls" / f"{os.getpid()}-{len(list((self.root / 'calls').iterdir()))}.txt").write_text(
+            f"{len(items)} {domain}")
+        return [self.by_pixels[self._key(rgb)] for rgb, _ in items]

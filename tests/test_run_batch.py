@@ -251,3 +251,28 @@ def test_dmcalib_job_uses_one_model_for_every_chunk(tmp_path, monkeypatch):
     assert len(got) == 8 and {e["source"] for e in got.values()} == {"dmcalib"}
     assert {e["fx"] for e in got.values()} == {333.0}
     assert hosts == [1] and sum(calls) == 8  # one model host for the three chunks
+
+
+def test_learned_depth_runs_on_one_shared_model_actor(tmp_path, monkeypatch, ray_cpus):  # noqa: F811
+    """`run_batch ROOT -- --pointmaps depth --depth dmcalib ...`: the depth model lives in one
+    long-lived actor (one per GPU on a GPU cluster); every scene task sends it its views as one
+    batch, and the metric depth it returns makes metric reconstructions."""
+    from pipelines import run_batch
+    from pipelines.batch_jobs import learned_depth_pool
+    from tests.recon_synthetic import write_scene
+
+    root = tmp_path / "scenes"
+    for k in range(2):
+        write_scene(root / f"s{k}", n=3, seed=k)
+    monkeypatch.setattr(run_batch, "learned_depth_pool", lambda job, engine: learned_depth_pool(
+        job, engine, factory="tests._batch_tasks:GroundTruthDepth"))
+    out = tmp_path / "out"
+    assert main([str(root), "-o", str(out), "--workers", "2", "-q", "--", "--mesh", "none", "--align-side", "160",
+                 "--pointmaps", "depth", "--depth", "dmcalib", "--weights", str(root), "--base", str(root),
+                 "--depth-domain", "indoor"]) == 0
+    calls = sorted(p.read_text() for p in (root / "calls").iterdir())
+    assert calls == ["3 indoor", "3 indoor"]  # one batch per scene
+    assert len({p.name.split("-")[0] for p in (root / "calls").iterdir()}) == 1  # one model process
+    for k in range(2):
+        rep = json.loads((out / f"s{k}" / "report.json").read_text())
+        assert rep["units"] == "metres" and rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.2
