@@ -12,6 +12,7 @@ import torch
 
 from calib.camera import Intrinsics
 from recon import dust3r_model as dm
+from tests.dm_tiny import torch_single_thread
 
 TINY = dict(enc_embed_dim=32, enc_depth=2, enc_num_heads=2, dec_embed_dim=24, dec_depth=10, dec_num_heads=2,
             head_type="dpt", img_size=(64, 64), pos_embed="RoPE100", landscape_only=False)
@@ -23,10 +24,8 @@ TINY_LINEAR = dict(TINY, head_type="linear", dec_depth=2)
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():
     """Tiny tensors: one torch thread is several times faster than two on a shared CI machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    with torch_single_thread():
+        yield
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ from calib.camera import Intrinsics
 from recon import dust3r_model as dm
 from recon.pointmaps import prepare_view
 from recon.pointmaps_dust3r import dust3r_pointmaps, implied_focal, network_to_grid
+from tests.dm_tiny import torch_single_thread
 
 TOY = Path(__file__).resolve().parents[1] / "data_samples" / "toy_room"
 TINY = dict(enc_embed_dim=32, enc_depth=2, enc_num_heads=2, dec_embed_dim=24, dec_depth=10, dec_num_heads=2,
@@ -22,10 +23,9 @@ TINY = dict(enc_embed_dim=32, enc_depth=2, enc_num_heads=2, dec_embed_dim=24, de
 
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    """Tiny tensors: one torch thread is several times faster than two on a shared CI machine."""
+    with torch_single_thread():
+        yield
 
 
 @pytest.fixture(scope="module")
