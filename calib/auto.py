@@ -24,8 +24,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from calib import estimators
-from calib import registry as _registry
+from calib import estimators, registry
 from calib.camera import Intrinsics
 from calib.prior import PRIOR_CONFIDENCE, PRIOR_HFOV_LONG_SIDE_DEG, prior_intrinsics
 from calib.registry import CalibrationError
@@ -33,7 +32,9 @@ from calib.registry import CalibrationError
 logger = logging.getLogger(__name__)
 
 #: "auto" and every registered method (calib.registry)
-METHODS = ("auto", *_registry.names())
+METHODS = ("auto", *registry.names())
+#: the methods the chain below composes itself; any other registered method runs alone
+CHAIN_METHODS = ("file", "exif", "dmcalib", "pattern", "multiview", "vanishing", "prior")
 
 __all__ = [
     "CalibrationResult", "CalibrationError", "calibrate", "prior_intrinsics", "read_intrinsics_file",
@@ -157,11 +158,10 @@ def _candidate(cam: Intrinsics | None, confidence: float, note: str = "") -> dic
     return {"intrinsics": None if cam is None else cam.to_dict(), "confidence": float(confidence), "note": note}
 
 
-def _weights_configured(options: dict[str, Any], method_name: str) -> bool:
-    from calib import registry
-
-    spec = registry.get(method_name)
-    return options.get("dmcalib_weights") is not None or bool(spec.weights_env and os.environ.get(spec.weights_env))
+def _dmcalib_configured(options: dict[str, Any]) -> bool:
+    """DM-Calib weights given (option or its environment variable)."""
+    env = registry.get("dmcalib").weights_env
+    return options.get("dmcalib_weights") is not None or bool(env and os.environ.get(env))
 
 
 def calibrate(
@@ -195,8 +195,6 @@ def calibrate(
     checkpoint folder; in "auto" it is used only when configured. Further keyword options
     (`dmcalib_base`, `device`, `steps`, `ensemble`, ...) are passed to the registered method.
     """
-    from calib import registry
-
     if method != "auto" and method not in registry.names():
         raise CalibrationError(f"unknown calibration method {method!r}; choose from {', '.join(METHODS)}")
     if len(images) == 0:
@@ -243,7 +241,7 @@ def calibrate(
     # the learned estimate: taken at once for a single image (or method "dmcalib"); with several
     # images it also starts the multi-view bundle adjustment, and the more confident of the two wins
     learned: dict[int, Any] = {}
-    if method == "dmcalib" or (method == "auto" and _weights_configured(options, "dmcalib")):
+    if method == "dmcalib" or (method == "auto" and _dmcalib_configured(options)):
         open_ = [k for k in range(n) if chosen[k] is None]
         if open_:
             defer = method == "auto" and n >= 2
@@ -335,7 +333,7 @@ def calibrate(
                 notes[k].append(f"vanishing: {est.extra['n_orthogonal']} orthogonal directions, "
                                 f"confidence {est.confidence:.2f}")
 
-    if method not in ("auto", "file", "exif", "dmcalib", "pattern", "multiview", "vanishing", "prior"):
+    if method != "auto" and method not in CHAIN_METHODS:
         # a method registered beyond the built-in chain: run it alone
         for k, est in enumerate(registry.get(method).estimate(request())):
             if est is not None:

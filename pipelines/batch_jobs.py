@@ -185,14 +185,21 @@ def _readable(paths: list[str]) -> tuple[list[Path], dict[str, str]]:
     return readable, skipped
 
 
-def calibrate_chunk(paths: list[str], job_args: list[str], out_file: str) -> dict[str, Any]:
-    """Calibrate one chunk of images -> {"images": {name: intrinsics + source + confidence},
-    "skipped": {name: reason}}; also written atomically to `out_file` (for --resume)."""
+def _calibrated_chunk(paths: list[str], out_file: str, entries_of) -> dict[str, Any]:
+    """{"inputs", "images": {name: intrinsics + source + confidence}, "skipped": {name: reason}} of
+    one chunk, `entries_of(readable paths)` giving one entry per readable image; also written
+    atomically to `out_file` (for --resume)."""
     readable, skipped = _readable(paths)
-    images = {r.image: _entry(r) for r in _calibrate_call(readable, job_args)} if readable else {}
-    doc = {"inputs": [Path(p).name for p in paths], "images": images, "skipped": skipped}
+    entries = entries_of(readable) if readable else []
+    doc = {"inputs": [Path(p).name for p in paths], "images": {p.name: e for p, e in zip(readable, entries)},
+           "skipped": skipped}
     write_json(out_file, doc)
     return doc
+
+
+def calibrate_chunk(paths: list[str], job_args: list[str], out_file: str) -> dict[str, Any]:
+    """Calibrate one chunk of images in this process (see `_calibrated_chunk`)."""
+    return _calibrated_chunk(paths, out_file, lambda readable: [_entry(r) for r in _calibrate_call(readable, job_args)])
 
 
 class LearnedCalibrator:
@@ -238,11 +245,7 @@ def run_learned_calibration(tasks: list[Task], job_args: list[str], engine: Engi
             paths, _, out_file = task.args
             ts = time.perf_counter()
             try:
-                readable, skipped = _readable(paths)
-                entries = pool.map(readable) if readable else []
-                doc = {"inputs": [Path(p).name for p in paths],
-                       "images": {p.name: e for p, e in zip(readable, entries)}, "skipped": skipped}
-                write_json(out_file, doc)
+                doc = _calibrated_chunk(paths, out_file, pool.map)
                 res = TaskResult(task.key, True, doc, seconds=time.perf_counter() - ts)
             except Exception as exc:  # noqa: BLE001 - recorded per chunk, the batch goes on
                 res = TaskResult(task.key, False, error=one_line(exc), seconds=time.perf_counter() - ts)

@@ -55,7 +55,7 @@ def write_outputs(out: Path, result: Reconstruction, opts: ReconOptions, scene_d
     from pipelines import report as report_mod
     from recon.export import write_reconstruction
 
-    written = write_reconstruction(out, result, mesh=opts.mesh, seed=opts.seed, write_json=write_json)
+    written = write_reconstruction(out, result, mesh=opts.mesh, seed=opts.seed)
     rep = report_mod.build_report(result, opts, scene_dir, num_points=written["num_points"], mesh=written["mesh"],
                                   ignored=ignored, extra_timings=written["timings"])
     report_mod.write_report(out, rep, result, scene_dir)

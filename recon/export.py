@@ -98,20 +98,16 @@ def write_mesh(out: Path, result, method: str) -> dict[str, Any]:
             "faces": int(len(mesh.faces)), "seconds": time.perf_counter() - t0}
 
 
-def write_reconstruction(out: str | Path, result, mesh: str = "bini", seed: int = 0,
-                         write_json=None) -> dict[str, Any]:
+def write_reconstruction(out: str | Path, result, mesh: str = "bini", seed: int = 0) -> dict[str, Any]:
     """Write every file of a Reconstruction into the existing folder `out` (no report).
 
     Returns {"num_points", "mesh" (what the mesh step did), "timings" (write_points_colmap_s,
-    mesh_s)}. `write_json(path, data)`
-    writes JSON (default: an atomic writer)."""
+    mesh_s)}."""
     from recon.colmap import scene_to_reconstruction, write_colmap_model
-    from recon.io import cameras_json, write_depth, write_glb, write_ply
-    from recon.io import write_json as write_json_atomic
+    from recon.io import cameras_json, write_depth, write_glb, write_json, write_ply
     from recon.refine import fused_point_cloud
 
     out = Path(out)
-    write_json = write_json or write_json_atomic
     t0 = time.perf_counter()
     scene = result.scene
     names = result.names

@@ -26,6 +26,7 @@ class PointmapGenerator:
     needs: tuple[str, ...] = ()
     weights_option: str | None = None  # the ReconOptions field that holds its checkpoint
     weights_hint: str = ""  # what to download, for the error when it is missing
+    fixed_kwargs: tuple[tuple[str, Any], ...] = ()  # keyword arguments the target always gets
 
     def load(self) -> Callable[..., Any]:
         module, _, func = self.target.partition(":")
@@ -39,9 +40,12 @@ _REGISTRY: dict[str, PointmapGenerator] = {}
 
 
 def register(name: str, description: str, target: str, needs: tuple[str, ...] = (),
-             weights_option: str | None = None, weights_hint: str = "") -> PointmapGenerator:
-    """Add a generator (a later registration of the same name replaces the earlier one)."""
-    gen = PointmapGenerator(name, description, target, tuple(needs), weights_option, weights_hint)
+             weights_option: str | None = None, weights_hint: str = "",
+             fixed_kwargs: dict[str, Any] | None = None) -> PointmapGenerator:
+    """Add a generator (a later registration of the same name replaces the earlier one).
+    fixed_kwargs: keyword arguments the target always gets (e.g. which method of a shared target)."""
+    gen = PointmapGenerator(name, description, target, tuple(needs), weights_option, weights_hint,
+                            tuple(sorted((fixed_kwargs or {}).items())))
     _REGISTRY[name] = gen
     return gen
 
@@ -64,9 +68,9 @@ def help_text() -> str:
 
 
 register("stereo", "feature matching + two-view geometry with the fixed intrinsics + dense rectified stereo "
-         "(weight-free default)", "recon.pointmaps:compute_pointmaps")
+         "(weight-free default)", "recon.pointmaps:compute_pointmaps", fixed_kwargs={"method": "stereo"})
 register("depth", "given or estimated metric depth per view, related by the verified two-view geometry",
-         "recon.pointmaps:compute_pointmaps", needs=("depth_maps",))
+         "recon.pointmaps:compute_pointmaps", needs=("depth_maps",), fixed_kwargs={"method": "depth"})
 register("dust3r", "DUSt3R network pointmaps (needs the released checkpoint, --dust3r-weights)",
          "recon.pointmaps_dust3r:dust3r_pointmaps", needs=("weights",), weights_option="dust3r_weights",
          weights_hint="the released DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth from naver/dust3r, a local file")

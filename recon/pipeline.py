@@ -454,8 +454,7 @@ def pairwise_pointmaps(work: Sequence[Any], pairs: Sequence[tuple[int, int]], op
         func = gen.load()
     except (ImportError, AttributeError) as exc:
         raise ReconstructionError(f"--pointmaps {gen.name} is not available in this installation ({exc})") from None
-    if gen.target == "recon.pointmaps:compute_pointmaps":
-        kwargs["method"] = gen.name
+    kwargs.update(gen.fixed_kwargs)
     return func(work, pairs, align_side=opts.align_side, options=StereoOptions(), progress=opts.progress,
                 max_pairs_per_view=max_pairs_per_view, **kwargs)
 
