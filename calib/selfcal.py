@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.numdiff import batched_jacobian
+
 logger = logging.getLogger(__name__)
 
 
@@ -100,12 +102,14 @@ def initial_intrinsics(
         return None
     usable_lines = {i: vl for i, vl in lines.items() if len(vl.vps) >= 2}
 
-    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        f = np.asarray(f_start, dtype=np.float64).copy()
-        c = c_known.copy()
-        xs = x.reshape(-1, 3)
-        f[free] = scale[free] * np.exp(xs[:, 0])
-        c[free] = centre[free] + xs[:, 1:3] * scale[free, None]
+    def unpack(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(m, 3 * n_free) parameter rows -> focals (m, n) and principal points (m, n, 2)."""
+        m = len(X)
+        f = np.tile(np.asarray(f_start, dtype=np.float64), (m, 1))
+        c = np.tile(c_known, (m, 1, 1))
+        xs = X.reshape(m, -1, 3)
+        f[:, free] = scale[free] * np.exp(xs[..., 0])
+        c[:, free] = centre[free] + xs[..., 1:3] * scale[free, None]
         return f, c
 
     pi = np.array([p[0] for p in pairs])
@@ -127,50 +131,56 @@ def initial_intrinsics(
     pair_mask = np.stack([present[:, 0] & present[:, 1], present[:, 0] & present[:, 2], present[:, 1] & present[:, 2]], axis=1)
 
     def frames_and_orth(Kinv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Kinv (m, n, 3, 3) -> Manhattan frames (m, n, 3, 3), orthogonality residuals (m, k)."""
+        m = len(Kinv)
         if len(line_ids) == 0:
-            return np.tile(np.eye(3), (n, 1, 1)), np.zeros(0)
-        d = np.einsum("qij,qaj->qai", Kinv[line_ids], V)
-        d /= np.maximum(np.linalg.norm(d, axis=2, keepdims=True), 1e-300)
-        dots = np.stack([(d[:, 0] * d[:, 1]).sum(1), (d[:, 0] * d[:, 2]).sum(1), (d[:, 1] * d[:, 2]).sum(1)], axis=1)
+            return np.tile(np.eye(3), (m, n, 1, 1)), np.zeros((m, 0))
+        d = np.einsum("mqij,qaj->mqai", Kinv[:, line_ids], V)
+        d /= np.maximum(np.linalg.norm(d, axis=3, keepdims=True), 1e-300)
+        dots = np.stack([(d[:, :, 0] * d[:, :, 1]).sum(2), (d[:, :, 0] * d[:, :, 2]).sum(2),
+                         (d[:, :, 1] * d[:, :, 2]).sum(2)], axis=2)
         q = np.arange(len(line_ids))
-        u = d[q, first]
-        v = d[q, second]
-        v = v - (u * v).sum(1, keepdims=True) * u
-        v /= np.linalg.norm(v, axis=1, keepdims=True)
-        frames = np.tile(np.eye(3), (n, 1, 1))
-        frames[line_ids] = np.stack([u, v, np.cross(u, v)], axis=2)
-        return frames, dots[pair_mask]
+        u = d[:, q, first]
+        v = d[:, q, second]
+        v = v - (u * v).sum(2, keepdims=True) * u
+        v /= np.linalg.norm(v, axis=2, keepdims=True)
+        frames = np.tile(np.eye(3), (m, n, 1, 1))
+        frames[:, line_ids] = np.stack([u, v, np.cross(u, v)], axis=3)
+        return frames, dots[:, pair_mask]
 
-    def residuals(x: np.ndarray) -> np.ndarray:
-        f, c = unpack(x)
-        Ks = np.zeros((n, 3, 3))
-        Ks[:, 0, 0] = Ks[:, 1, 1] = f
-        Ks[:, 0, 2], Ks[:, 1, 2], Ks[:, 2, 2] = c[:, 0], c[:, 1], 1.0
-        Kinv = np.zeros((n, 3, 3))
-        Kinv[:, 0, 0] = Kinv[:, 1, 1] = 1.0 / f
-        Kinv[:, 0, 2], Kinv[:, 1, 2], Kinv[:, 2, 2] = -c[:, 0] / f, -c[:, 1] / f, 1.0
+    def residuals_batch(X: np.ndarray) -> np.ndarray:
+        """Residuals of m parameter rows at once: (m, 3 * n_free) -> (m, n_residuals)."""
+        m = len(X)
+        f, c = unpack(X)
+        Ks = np.zeros((m, n, 3, 3))
+        Ks[..., 0, 0] = Ks[..., 1, 1] = f
+        Ks[..., 0, 2], Ks[..., 1, 2], Ks[..., 2, 2] = c[..., 0], c[..., 1], 1.0
+        Kinv = np.zeros((m, n, 3, 3))
+        Kinv[..., 0, 0] = Kinv[..., 1, 1] = 1.0 / f
+        Kinv[..., 0, 2], Kinv[..., 1, 2], Kinv[..., 2, 2] = -c[..., 0] / f, -c[..., 1] / f, 1.0
         frames, orth = frames_and_orth(Kinv)
         out = [orth / sigma_orth]
-        E = np.einsum("pji,pjk,pkl->pil", Ks[pj], Fs, Ks[pi])
-        E /= np.linalg.norm(E, axis=(1, 2))[:, None, None]
+        E = np.einsum("mpji,pjk,mpkl->mpil", Ks[:, pj], Fs, Ks[:, pi])
+        E /= np.linalg.norm(E, axis=(2, 3))[..., None, None]
         U, S, Vt = np.linalg.svd(E)
-        out.append(wts * (S[:, 0] - S[:, 1]) / (S[:, 0] + S[:, 1]) / sigma_mc)
+        out.append(wts * (S[..., 0] - S[..., 1]) / (S[..., 0] + S[..., 1]) / sigma_mc)
         if with_frames.any():
-            U = U * np.sign(np.linalg.det(U))[:, None, None]
-            Vt = Vt * np.sign(np.linalg.det(Vt))[:, None, None]
+            U = U * np.sign(np.linalg.det(U))[..., None, None]
+            Vt = Vt * np.sign(np.linalg.det(Vt))[..., None, None]
             sel = np.flatnonzero(with_frames)
-            Qi = frames[pi[sel]]
-            QjT = frames[pj[sel]].transpose(0, 2, 1)
-            ra = _signed_permutation_residual(QjT @ (U[sel] @ W @ Vt[sel]) @ Qi)
-            rb = _signed_permutation_residual(QjT @ (U[sel] @ W.T @ Vt[sel]) @ Qi)
-            use_a = (ra * ra).sum(1) < (rb * rb).sum(1)
-            r = np.where(use_a[:, None], ra, rb)
-            out.append((wts[sel, None] * r / sigma_rot).ravel())
-        return np.concatenate(out)
+            Qi = frames[:, pi[sel]]
+            QjT = frames[:, pj[sel]].transpose(0, 1, 3, 2)
+            ra = _signed_permutation_residual(QjT @ (U[:, sel] @ W @ Vt[:, sel]) @ Qi)
+            rb = _signed_permutation_residual(QjT @ (U[:, sel] @ W.T @ Vt[:, sel]) @ Qi)
+            use_a = (ra * ra).sum(-1) < (rb * rb).sum(-1)
+            r = np.where(use_a[..., None], ra, rb)
+            out.append((wts[sel, None] * r / sigma_rot).reshape(m, -1))
+        return np.concatenate(out, axis=1)
 
-    # Jacobian sparsity (each residual involves one or two images): grouped finite differences
-    from scipy.sparse import lil_matrix
+    def residuals(x: np.ndarray) -> np.ndarray:
+        return residuals_batch(x[None])[0]
 
+    # Jacobian sparsity (each residual involves one or two images)
     col = -np.ones(n, dtype=int)
     col[free] = np.arange(len(free))
     rows: list[list[int]] = []
@@ -179,7 +189,7 @@ def initial_intrinsics(
     rows += [[int(i), int(j)] for i, j in zip(pi, pj)]
     for k in np.flatnonzero(with_frames):
         rows += [[int(pi[k]), int(pj[k])]] * 9
-    sparsity = lil_matrix((len(rows), 3 * len(free)), dtype=int)
+    sparsity = np.zeros((len(rows), 3 * len(free)), dtype=bool)
     for r, imgs in enumerate(rows):
         for i in imgs:
             if col[i] >= 0:
@@ -197,19 +207,19 @@ def initial_intrinsics(
     best = None
     lower = np.tile([math.log(0.1), -1.0, -1.0], len(free))
     upper = np.tile([math.log(10.0), 1.0, 1.0], len(free))
+    # few images: dense exact trust region; more: the sparse Jacobian with lsmr
+    jac = batched_jacobian(residuals_batch, lower, upper, sparsity if len(free) > 4 else None)
     for x0 in starts:
         x0 = np.clip(x0, lower + 1e-6, upper - 1e-6)
         try:
-            # few images: dense exact trust region; more: grouped finite differences with lsmr
-            sparse_kw = {"jac_sparsity": sparsity} if len(free) > 4 else {}
-            res = least_squares(residuals, x0, bounds=(lower, upper), loss="cauchy", f_scale=3.0, max_nfev=60,
-                                ftol=1e-6, xtol=1e-6, **sparse_kw)
+            res = least_squares(residuals, x0, jac=jac, bounds=(lower, upper), loss="cauchy", f_scale=3.0,
+                                max_nfev=60, ftol=1e-6, xtol=1e-6)
         except (np.linalg.LinAlgError, ValueError):
             continue
         if best is None or res.cost < best.cost:
             best = res
     if best is None:
         return None
-    f, c = unpack(best.x)
+    f, c = (a[0] for a in unpack(best.x[None]))
     logger.debug("self-calibration start: cost %.2f over %d starts", best.cost, len(starts))
     return SelfCalResult(f, c, float(best.cost), len(starts))

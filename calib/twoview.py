@@ -124,9 +124,13 @@ def bougnoux_focals(F: np.ndarray, pp1: tuple[float, float], pp2: tuple[float, f
 
 def essential_cost(F: np.ndarray, K1: np.ndarray, K2: np.ndarray) -> float:
     """Mendonça-Cipolla cost (s1 - s2) / (s1 + s2) of E = K2^T F K1: 0 for consistent intrinsics."""
-    E = K2.T @ F @ K1
-    s = np.linalg.svd(E, compute_uv=False)
-    return float((s[0] - s[1]) / max(s[0] + s[1], 1e-300))
+    return float(essential_costs(F[None], K1[None], K2[None])[0])
+
+
+def essential_costs(Fs: np.ndarray, K1s: np.ndarray, K2s: np.ndarray) -> np.ndarray:
+    """`essential_cost` of many pairs at once: (P, 3, 3) stacks of F (x2^T F x1 = 0), K1 and K2."""
+    s = np.linalg.svd(K2s.transpose(0, 2, 1) @ Fs @ K1s, compute_uv=False)
+    return (s[:, 0] - s[:, 1]) / np.maximum(s[:, 0] + s[:, 1], 1e-300)
 
 
 def verify_pair(

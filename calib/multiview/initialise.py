@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from calib.multiview.options import MultiViewOptions
-from calib.twoview import PairGeometry, essential_cost
+from calib.twoview import PairGeometry, essential_costs
 
 if TYPE_CHECKING:
     from calib.multiview.prepare import Prepared
@@ -28,13 +28,9 @@ def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
     return float(v[np.searchsorted(cw, 0.5 * cw[-1])])
 
 
-def consensus_focals(
-    n: int, pairs: list[PairGeometry], f_default: np.ndarray, known: np.ndarray, c0: np.ndarray, max_h: float
-) -> tuple[np.ndarray, np.ndarray, list[list[float]]]:
-    """Per-image focal from the pairs' Bougnoux estimates (weighted median of log f), refined by the
-    essential-matrix cost over the view graph. Returns (focals, has_estimate, estimates per image)."""
-    from scipy.optimize import least_squares
-
+def pair_focal_estimates(n: int, pairs: list[PairGeometry], max_h: float) -> list[list[tuple[float, float]]]:
+    """Per image, the (Bougnoux focal, weight) of every pair it is part of whose homography share
+    is at most max_h; weight = inliers x (1 - homography share)."""
     est: list[list[tuple[float, float]]] = [[] for _ in range(n)]
     for pg in pairs:
         if pg.h_ratio > max_h:
@@ -43,6 +39,25 @@ def consensus_focals(
         for idx, fval in ((pg.i, pg.focal_i), (pg.j, pg.focal_j)):
             if fval is not None:
                 est[idx].append((fval, w))
+    return est
+
+
+def camera_matrices(f: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) K of square-pixel pinhole cameras: focals f (N,) and principal points c (N, 2), px."""
+    K = np.zeros((len(f), 3, 3))
+    K[:, 0, 0] = K[:, 1, 1] = f
+    K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = c[:, 0], c[:, 1], 1.0
+    return K
+
+
+def consensus_focals(
+    n: int, pairs: list[PairGeometry], f_default: np.ndarray, known: np.ndarray, c0: np.ndarray, max_h: float
+) -> tuple[np.ndarray, np.ndarray, list[list[float]]]:
+    """Per-image focal from the pairs' Bougnoux estimates (weighted median of log f), refined by the
+    essential-matrix cost over the view graph. Returns (focals, has_estimate, estimates per image)."""
+    from scipy.optimize import least_squares
+
+    est = pair_focal_estimates(n, pairs, max_h)
     f = f_default.copy()
     has = np.zeros(n, dtype=bool)
     for k in range(n):
@@ -57,15 +72,16 @@ def consensus_focals(
     usable = [pg for pg in pairs if pg.h_ratio <= max_h]
     free = np.flatnonzero(~known & has)
     if len(free) and usable:
+        pi = np.array([pg.i for pg in usable])
+        pj = np.array([pg.j for pg in usable])
+        Fs = np.stack([pg.F for pg in usable])
+        w = np.sqrt(np.array([pg.n_inliers for pg in usable]) / 100.0)
 
         def fun(x: np.ndarray) -> np.ndarray:
             ff = f.copy()
             ff[free] = np.exp(x)
-            out = []
-            for pg in usable:
-                w = math.sqrt(pg.n_inliers / 100.0)
-                out.append(w * essential_cost(pg.F, camera_matrix(ff[pg.i], c0[pg.i]), camera_matrix(ff[pg.j], c0[pg.j])))
-            return np.asarray(out)
+            K = camera_matrices(ff, c0)
+            return w * essential_costs(Fs, K[pi], K[pj])
 
         res = least_squares(fun, np.log(f[free]), loss="cauchy", f_scale=0.05, max_nfev=200)
         refined = np.exp(res.x)

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from calib.camera import Intrinsics
-from calib.multiview.initialise import consensus_focals
+from calib.multiview.initialise import pair_focal_estimates
 from calib.multiview.options import MultiViewOptions
 
 if TYPE_CHECKING:
@@ -104,8 +104,8 @@ def assemble_result(prep: Prepared, best: Hypothesis, known: dict[int, Intrinsic
     for i in range(n):
         if intr[i] is None and i not in unconstrained:
             unconstrained[i] = "not registered in the reconstruction"
-    _, _, pair_est = consensus_focals(n, prep.pairs, prep.f_known, prep.known_mask, prep.c0, 1.0)
-    pair_focals = [[float(x / prep.scale[k]) for x in pair_est[k]] for k in range(n)]
+    pair_est = pair_focal_estimates(n, prep.pairs, 1.0)
+    pair_focals = [[float(e[0] / prep.scale[k]) for e in pair_est[k]] for k in range(n)]
     stats = {
         "n_pairs": len(prep.pairs),
         "n_points": int(np.sum(~np.isnan(rec.points[:, 0]))),
