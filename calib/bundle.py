@@ -187,14 +187,45 @@ def _line_terms(p: BundleProblem, with_jac: bool):
     return r, Jc / sl[:, None], Jm / sl[:, None]
 
 
-def _group_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """Sum rows of `values` (K, ...) into n groups by `index` (fast replacement for np.add.at)."""
+def _grouping(index: np.ndarray, n: int):
+    """(n, K) CSR matrix that sums K rows into n groups by `index` (a fast np.add.at)."""
     from scipy.sparse import csr_matrix
 
     K = len(index)
-    flat = values.reshape(K, -1)
-    A = csr_matrix((np.ones(K), (index, np.arange(K))), shape=(n, K))
-    return np.asarray(A @ flat).reshape((n,) + values.shape[1:])
+    return csr_matrix((np.ones(K), (index, np.arange(K))), shape=(n, K))
+
+
+def _sum_groups(A, values: np.ndarray) -> np.ndarray:
+    """Rows of `values` (K, ...) summed by the grouping matrix A (n, K) -> (n, ...)."""
+    flat = values.reshape(len(values), -1)
+    return np.asarray(A @ flat).reshape((A.shape[0],) + values.shape[1:])
+
+
+@dataclass
+class _Layout:
+    """The observation structure of a problem, fixed during a solve and built once: grouping
+    matrices by camera, by point and (lines) by camera, and per pair of cameras (a <= b) the
+    observation indices of the points both see."""
+
+    by_cam: object
+    by_pt: object
+    seg_by_cam: object | None
+    shared: list[tuple[int, int, np.ndarray, np.ndarray]]
+
+    @classmethod
+    def of(cls, p: BundleProblem) -> _Layout:
+        N, M = p.n_cams, len(p.points)
+        table = -np.ones((N, M), dtype=np.int64)
+        table[p.obs_cam, p.obs_pt] = np.arange(len(p.obs_cam))
+        seen = table >= 0
+        shared = []
+        for a in range(N):
+            for b in range(a, N):
+                common = seen[a] & seen[b]
+                if common.any():
+                    shared.append((a, b, table[a, common], table[b, common]))
+        seg_by_cam = _grouping(p.seg_cam, N) if p.has_lines else None
+        return cls(_grouping(p.obs_cam, N), _grouping(p.obs_pt, M), seg_by_cam, shared)
 
 
 def _inv3(H: np.ndarray) -> np.ndarray:
@@ -234,10 +265,11 @@ def _free_camera_mask(p: BundleProblem) -> np.ndarray:
     return mask
 
 
-def _normal_equations(p: BundleProblem):
+def _normal_equations(p: BundleProblem, layout: _Layout | None = None):
     """Whitened, IRLS-weighted normal equations: camera block (dense), camera-point blocks,
     point blocks, gradients."""
-    N, M = p.n_cams, len(p.points)
+    N = p.n_cams
+    lay = layout or _Layout.of(p)
     nM = 3 if (p.has_lines and p.refine_manhattan) else 0
     nc = N * CAM_DOF + nM
     r, z, Jc, Jp = _point_terms(p, True)
@@ -247,20 +279,20 @@ def _normal_equations(p: BundleProblem):
     # camera-camera blocks from points
     wJc = Jc * w[:, None, None]
     wJp = Jp * w[:, None, None]
-    Hcam = _group_sum(p.obs_cam, np.matmul(wJc.transpose(0, 2, 1), Jc), N)
-    gcam = _group_sum(p.obs_cam, np.matmul(wJc.transpose(0, 2, 1), r[:, :, None])[..., 0], N)
+    Hcam = _sum_groups(lay.by_cam, np.matmul(wJc.transpose(0, 2, 1), Jc))
+    gcam = _sum_groups(lay.by_cam, np.matmul(wJc.transpose(0, 2, 1), r[:, :, None])[..., 0])
     # point blocks
-    Hpp = _group_sum(p.obs_pt, np.matmul(wJp.transpose(0, 2, 1), Jp), M)
-    gp = _group_sum(p.obs_pt, np.matmul(wJp.transpose(0, 2, 1), r[:, :, None])[..., 0], M)
+    Hpp = _sum_groups(lay.by_pt, np.matmul(wJp.transpose(0, 2, 1), Jp))
+    gp = _sum_groups(lay.by_pt, np.matmul(wJp.transpose(0, 2, 1), r[:, :, None])[..., 0])
     Hcp_obs = np.matmul(wJc.transpose(0, 2, 1), Jp)  # (K, 9, 3) per observation
     if p.has_lines:
         rl, Jlc, Jlm = _line_terms(p, True)
         wl = _cauchy_weights(np.abs(rl), p.robust_scale)
-        Hcam += _group_sum(p.seg_cam, np.einsum("l,li,lj->lij", wl, Jlc, Jlc), N)
-        gcam += _group_sum(p.seg_cam, (wl * rl)[:, None] * Jlc, N)
+        Hcam += _sum_groups(lay.seg_by_cam, np.einsum("l,li,lj->lij", wl, Jlc, Jlc))
+        gcam += _sum_groups(lay.seg_by_cam, (wl * rl)[:, None] * Jlc)
         if nM:
             Hmm = np.einsum("l,li,lj->ij", wl, Jlm, Jlm)
-            Hcm = _group_sum(p.seg_cam, np.einsum("l,li,lj->lij", wl, Jlc, Jlm), N)
+            Hcm = _sum_groups(lay.seg_by_cam, np.einsum("l,li,lj->lij", wl, Jlc, Jlm))
             Hcc[N * CAM_DOF :, N * CAM_DOF :] = Hmm
             Hcc[: N * CAM_DOF, N * CAM_DOF :] = Hcm.reshape(N * CAM_DOF, 3)
             Hcc[N * CAM_DOF :, : N * CAM_DOF] = Hcm.reshape(N * CAM_DOF, 3).T
@@ -281,25 +313,19 @@ class _Schur:
     per-observation (camera, point) blocks: S is accumulated per pair of cameras over the points
     they share (one BLAS product per pair)."""
 
-    def __init__(self, p: BundleProblem, Hcc: np.ndarray, Hcp_obs: np.ndarray, Hpp_inv: np.ndarray):
-        N, M = p.n_cams, len(Hpp_inv)
+    def __init__(self, p: BundleProblem, Hcc: np.ndarray, Hcp_obs: np.ndarray, Hpp_inv: np.ndarray,
+                 layout: _Layout | None = None):
         self.p, self.Hcp_obs, self.Hpp_inv = p, Hcp_obs, Hpp_inv
+        self.layout = layout or _Layout.of(p)
         self.Y_obs = np.matmul(Hcp_obs, Hpp_inv[p.obs_pt])  # (K, 9, 3)
-        table = -np.ones((N, M), dtype=np.int64)
-        table[p.obs_cam, p.obs_pt] = np.arange(len(p.obs_cam))
         S = Hcc.copy()
-        for a in range(N):
-            for b in range(a, N):
-                common = (table[a] >= 0) & (table[b] >= 0)
-                if not common.any():
-                    continue
-                ia, ib = table[a, common], table[b, common]
-                Ya = self.Y_obs[ia].transpose(1, 0, 2).reshape(CAM_DOF, -1)
-                Hb = Hcp_obs[ib].transpose(1, 0, 2).reshape(CAM_DOF, -1)
-                block = Ya @ Hb.T
-                S[a * CAM_DOF : (a + 1) * CAM_DOF, b * CAM_DOF : (b + 1) * CAM_DOF] -= block
-                if b != a:
-                    S[b * CAM_DOF : (b + 1) * CAM_DOF, a * CAM_DOF : (a + 1) * CAM_DOF] -= block.T
+        for a, b, ia, ib in self.layout.shared:
+            Ya = self.Y_obs[ia].transpose(1, 0, 2).reshape(CAM_DOF, -1)
+            Hb = Hcp_obs[ib].transpose(1, 0, 2).reshape(CAM_DOF, -1)
+            block = Ya @ Hb.T
+            S[a * CAM_DOF : (a + 1) * CAM_DOF, b * CAM_DOF : (b + 1) * CAM_DOF] -= block
+            if b != a:
+                S[b * CAM_DOF : (b + 1) * CAM_DOF, a * CAM_DOF : (a + 1) * CAM_DOF] -= block.T
         self.S = S
 
     def reduced_gradient(self, gc: np.ndarray, gp: np.ndarray) -> np.ndarray:
@@ -308,20 +334,20 @@ class _Schur:
         N = p.n_cams
         out = gc.copy()
         yg = np.matmul(self.Y_obs, gp[p.obs_pt][:, :, None])[..., 0]  # (K, 9)
-        out[: N * CAM_DOF] -= _group_sum(p.obs_cam, yg, N).reshape(-1)
+        out[: N * CAM_DOF] -= _sum_groups(self.layout.by_cam, yg).reshape(-1)
         return out
 
     def point_step(self, gp: np.ndarray, dcam: np.ndarray) -> np.ndarray:
         """dX_j = -Hpp_j^-1 (gp_j + Hpc_j dc)."""
         p = self.p
         hd = np.matmul(self.Hcp_obs.transpose(0, 2, 1), dcam[p.obs_cam][:, :, None])[..., 0]  # (K, 3)
-        rhs = gp + _group_sum(p.obs_pt, hd, len(gp))
+        rhs = gp + _sum_groups(self.layout.by_pt, hd)
         return -np.einsum("mij,mj->mi", self.Hpp_inv, rhs)
 
 
-def _schur(p: BundleProblem, Hcc, Hcp_obs, Hpp_inv):
+def _schur(p: BundleProblem, Hcc, Hcp_obs, Hpp_inv, layout: _Layout | None = None):
     """(S, _Schur) - kept for the covariance."""
-    sc = _Schur(p, Hcc, Hcp_obs, Hpp_inv)
+    sc = _Schur(p, Hcc, Hcp_obs, Hpp_inv, layout)
     return sc.S, sc
 
 
@@ -343,8 +369,9 @@ def solve(p: BundleProblem, max_iterations: int = 50, tol: float = 1e-7, covaria
     initial = cost
     lam = 1e-3
     it = 0
+    layout = _Layout.of(p)
     for it in range(1, max_iterations + 1):
-        Hcc, gc, Hcp_obs, Hpp, gp, nM = _normal_equations(p)
+        Hcc, gc, Hcp_obs, Hpp, gp, nM = _normal_equations(p, layout)
         free_full = np.concatenate([free.reshape(-1), np.ones(nM, dtype=bool)])
         improved = False
         schur = None
@@ -355,7 +382,7 @@ def solve(p: BundleProblem, max_iterations: int = 50, tol: float = 1e-7, covaria
             if schur is None or lam > 60 * lam_pts:
                 lam_pts = lam
                 Hpp_d = Hpp + lam * (np.einsum("kii->ki", Hpp)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
-                schur = _Schur(p, Hcc, Hcp_obs, _inv3(Hpp_d))
+                schur = _Schur(p, Hcc, Hcp_obs, _inv3(Hpp_d), layout)
                 gred = schur.reduced_gradient(gc, gp)
             Sf = schur.S[np.ix_(free_full, free_full)]
             diag = np.diag(Sf).copy()
@@ -385,7 +412,7 @@ def solve(p: BundleProblem, max_iterations: int = 50, tol: float = 1e-7, covaria
             break
     report = _report(p, initial, cost, it)
     if covariance:
-        report.intrinsics_cov = intrinsics_covariance(p)
+        report.intrinsics_cov = intrinsics_covariance(p, layout)
     return report
 
 
@@ -399,14 +426,15 @@ def _copy_state(dst: BundleProblem, src: BundleProblem) -> None:
         dst.R_M[:] = src.R_M
 
 
-def intrinsics_covariance(p: BundleProblem) -> np.ndarray:
+def intrinsics_covariance(p: BundleProblem, layout: _Layout | None = None) -> np.ndarray:
     """(N, 3, 3) covariance of (log f, cx, cy) per camera (pixels for c), from the undamped reduced
     system with the residual variance estimated from the robust inliers; inf for fixed entries."""
     N = p.n_cams
     free = _free_camera_mask(p)
-    Hcc, gc, Hcp_obs, Hpp, gp, nM = _normal_equations(p)
+    layout = layout or _Layout.of(p)
+    Hcc, gc, Hcp_obs, Hpp, gp, nM = _normal_equations(p, layout)
     Hpp_inv = _inv3(Hpp + 1e-9 * np.eye(3))
-    S, _ = _schur(p, Hcc, Hcp_obs, Hpp_inv)
+    S, _ = _schur(p, Hcc, Hcp_obs, Hpp_inv, layout)
     free_full = np.concatenate([free.reshape(-1), np.ones(nM, dtype=bool)])
     Sf = S[np.ix_(free_full, free_full)]
     if not np.all(np.isfinite(Sf)) or np.max(np.abs(np.diag(Sf)), initial=0.0) > 1e60:

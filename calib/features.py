@@ -13,7 +13,7 @@ given (the working resolution).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -101,6 +101,16 @@ class DescriptorIndex:
         return self.matcher.knnMatch(query, k=k)
 
 
+def build_indices(features: Sequence[Features | None]) -> list[DescriptorIndex | None]:
+    """FLANN indices of several images, in order (None stays None). The randomised kd-trees draw
+    from OpenCV's global generator, so it is first reset to its default state: the trees, and the
+    matches, are then those of a fresh process, whatever ran before (or ran in another process)."""
+    import cv2
+
+    cv2.setRNGSeed(0)  # seed 0 -> OpenCV's default state
+    return [DescriptorIndex(f) if f is not None else None for f in features]
+
+
 def match_features(
     f1: Features,
     f2: Features,
@@ -131,10 +141,11 @@ def _match_flann(f1: Features, f2: Features, ratio: float, mutual: bool, index_1
                  index_2: DescriptorIndex | None) -> np.ndarray:
     if len(f1) < 2 or len(f2) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    # built and queried in this order (FLANN's randomised trees draw from OpenCV's generator)
-    if mutual:
-        index_1 = index_1 or DescriptorIndex(f1)
-    index_2 = index_2 or DescriptorIndex(f2)
+    # built in this order from the reset generator (FLANN's randomised trees draw from it)
+    if (mutual and index_1 is None) or index_2 is None:
+        built = build_indices([f1 if mutual and index_1 is None else None, f2 if index_2 is None else None])
+        index_1 = index_1 or built[0]
+        index_2 = index_2 or built[1]
     ab = index_2.knn(f1.descriptors, 2)
     back = None
     if mutual:

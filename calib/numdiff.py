@@ -11,10 +11,12 @@ so `least_squares` picks the same trust-region solver as with its own finite dif
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
-from scipy.sparse import csr_matrix
+
+if TYPE_CHECKING:
+    from scipy.sparse import csr_matrix
 
 BatchedResiduals = Callable[[np.ndarray], np.ndarray]  # (m, n_params) -> (m, n_residuals)
 
@@ -65,6 +67,8 @@ def batched_jacobian(
         J = ((values[1:] - values[0]) / dx[:, None]).T
         if mask is None:
             return J
+        from scipy.sparse import csr_matrix
+
         return csr_matrix(np.where(mask, J, 0.0))
 
     return jac

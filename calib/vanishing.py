@@ -259,13 +259,14 @@ def _endpoint_residuals(
     vps: np.ndarray, seg: np.ndarray, assign: np.ndarray
 ) -> np.ndarray:
     """Distance (px) of each segment's first end point to the line through its midpoint and its
-    vanishing point; vps (3, 3) rows homogeneous, assign (N,) direction index."""
+    vanishing point; vps (3, 3) rows homogeneous (or a stack (m, 3, 3) -> (m, N)), assign (N,)
+    direction index."""
     p1 = np.column_stack([seg[:, 0:2], np.ones(len(seg))])
     mid = np.column_stack([0.5 * (seg[:, 0:2] + seg[:, 2:4]), np.ones(len(seg))])
-    v = vps[assign]
+    v = vps[..., assign, :]
     line = np.cross(mid, v)
-    norm = np.linalg.norm(line[:, :2], axis=1)
-    return np.einsum("ij,ij->i", line, p1) / np.maximum(norm, 1e-12)
+    norm = np.linalg.norm(line[..., :2], axis=-1)
+    return np.einsum("...ij,ij->...i", line, p1) / np.maximum(norm, 1e-12)
 
 
 def _rodrigues(r: np.ndarray) -> np.ndarray:
@@ -318,6 +319,8 @@ def _refine(
     """Robust refinement of (R, f[, c]) over the segments assigned to the Manhattan axes."""
     from scipy.optimize import least_squares
 
+    from calib.numdiff import batched_jacobian
+
     lines, mid, direction, length = geometry
     thr = math.sin(math.radians(2.0 * opt.inlier_angle_deg))
     scale = max(width, height)
@@ -328,17 +331,23 @@ def _refine(
             return None
         s_used, a_used = seg[used], assign[used]
 
-        def fun(x: np.ndarray) -> np.ndarray:
+        def vanishing_points(x: np.ndarray) -> np.ndarray:
             Rx = _rodrigues(x[:3]) @ R
             fx = scale * math.exp(x[3])
             ccx, ccy = (x[4] * scale + cx, x[5] * scale + cy) if estimate_pp else (cx, cy)
             K = np.array([[fx, 0, ccx], [0, fx, ccy], [0, 0, 1.0]])
-            vps = (K @ Rx).T
-            return _endpoint_residuals(vps, s_used, a_used)
+            return (K @ Rx).T
+
+        def fun(x: np.ndarray) -> np.ndarray:
+            return _endpoint_residuals(vanishing_points(x), s_used, a_used)
+
+        def fun_batch(X: np.ndarray) -> np.ndarray:
+            return _endpoint_residuals(np.stack([vanishing_points(x) for x in X]), s_used, a_used)
 
         x0 = np.zeros(6 if estimate_pp else 4)
         x0[3] = math.log(f / scale)
-        res = least_squares(fun, x0, loss="soft_l1", f_scale=1.0, x_scale="jac", max_nfev=60)
+        res = least_squares(fun, x0, jac=batched_jacobian(fun_batch), loss="soft_l1", f_scale=1.0, x_scale="jac",
+                            max_nfev=60)
         x = res.x
         R = _rodrigues(x[:3]) @ R
         f = scale * math.exp(x[3])
@@ -399,19 +408,27 @@ _RESULT_CACHE: OrderedDict[tuple, VanishingResult] = OrderedDict()
 _RESULT_CACHE_SIZE = 32
 
 
+def _cache_key(gray: np.ndarray, opt: VanishingOptions, estimate_pp: bool | None) -> tuple:
+    digest = hashlib.blake2b(np.ascontiguousarray(gray).tobytes(), digest_size=16).digest()
+    return (digest, gray.shape, gray.dtype.str, repr(opt), estimate_pp)
+
+
 def _calibrate_gray(gray: np.ndarray, opt: VanishingOptions, estimate_pp: bool | None) -> VanishingResult:
     """`_calibrate_gray_uncached`, memoised on the image content and the options."""
-    gray = np.ascontiguousarray(gray)
-    digest = hashlib.blake2b(gray.tobytes(), digest_size=16).digest()
-    key = (digest, gray.shape, gray.dtype.str, repr(opt), estimate_pp)
+    key = _cache_key(gray, opt, estimate_pp)
     if key in _RESULT_CACHE:
         _RESULT_CACHE.move_to_end(key)
         return copy.deepcopy(_RESULT_CACHE[key])
-    result = _calibrate_gray_uncached(gray, opt, estimate_pp)
-    _RESULT_CACHE[key] = copy.deepcopy(result)
+    result = _calibrate_gray_uncached(np.ascontiguousarray(gray), opt, estimate_pp)
+    remember_result(gray, opt, estimate_pp, result)
+    return result
+
+
+def remember_result(gray: np.ndarray, opt: VanishingOptions, estimate_pp: bool | None, result: VanishingResult) -> None:
+    """Memoise a `_calibrate_gray` result computed elsewhere (in a forked process)."""
+    _RESULT_CACHE[_cache_key(gray, opt, estimate_pp)] = copy.deepcopy(result)
     while len(_RESULT_CACHE) > _RESULT_CACHE_SIZE:
         _RESULT_CACHE.popitem(last=False)
-    return result
 
 
 def _calibrate_gray_uncached(gray: np.ndarray, opt: VanishingOptions, estimate_pp: bool | None) -> VanishingResult:

@@ -4,6 +4,7 @@ each start, keep the hypothesis that explains the data best (see the `calib.mult
 from __future__ import annotations
 
 import time
+from functools import partial
 from typing import Any, Sequence
 
 import numpy as np
@@ -14,6 +15,7 @@ from calib.multiview.options import MultiViewOptions
 from calib.multiview.prepare import prepare
 from calib.multiview.result import MultiViewResult, assemble_result, empty_result
 from calib.multiview.selection import Hypothesis, check_principal_points_by_points, run_hypothesis
+from calib.parallel import run_forked
 
 
 def calibrate_multiview(
@@ -47,12 +49,12 @@ def calibrate_multiview(
             f[k], c[k] = 0.5 * (kc.fx + kc.fy), (kc.cx, kc.cy)
         hyps.append(("initial", f, c, np.ones(n, dtype=bool)))
     t_init = time.perf_counter()
-    results: list[Hypothesis] = []
-    last_reasons = dict(prep.unconstrained)
-    for name, f, c, has_f in hyps:
-        hyp, last_reasons = run_hypothesis(prep, name, f, c, has_f, opt, last_reasons)
-        if hyp is not None:
-            results.append(hyp)
+    # the hypotheses are independent (each seeds its own generator): one per core
+    runs = run_forked([partial(_run_detached, prep, name, f, c, has_f, opt) for name, f, c, has_f in hyps])
+    results: list[Hypothesis] = [hyp for hyp, _ in runs if hyp is not None]
+    for hyp in results:  # the shared inputs were left out of the results that travelled back
+        hyp.rec.feats, hyp.rec.tracks = prep.feats, prep.tracks
+    last_reasons = runs[-1][1] if runs else dict(prep.unconstrained)
     if not results:
         return empty_result(n, last_reasons)
     best = min(results, key=lambda h: h.score)
@@ -61,3 +63,12 @@ def calibrate_multiview(
     t_end = time.perf_counter()
     timings = dict(prep.timings, init=t_init - t_start - sum(prep.timings.values()), reconstruct_refine=t_end - t_init)
     return assemble_result(prep, best, known, results, timings, t_end - t_start, opt)
+
+
+def _run_detached(prep, name: str, f: np.ndarray, c: np.ndarray, has_f: np.ndarray, opt: MultiViewOptions):
+    """`run_hypothesis`, its reconstruction returned without the image set's features and tracks
+    (the caller has them; they need not be copied back from a forked process)."""
+    hyp, reasons = run_hypothesis(prep, name, f, c, has_f, opt, dict(prep.unconstrained))
+    if hyp is not None:
+        hyp.rec.feats, hyp.rec.tracks = None, None
+    return hyp, reasons

@@ -6,15 +6,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from calib.camera import Intrinsics
+from calib.features import build_indices
 from calib.image_io import working_gray
 from calib.multiview.options import MultiViewOptions
 from calib.multiview.tracks import Tracks
-from calib.twoview import DescriptorIndex, Features, PairGeometry, bougnoux_focals, extract_features, verify_pair
+from calib.parallel import run_forked
+from calib.twoview import Features, PairGeometry, bougnoux_focals, extract_features, verify_pair
 
 
 @dataclass
@@ -39,7 +41,7 @@ class Prepared:
 
 
 def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intrinsics]) -> Prepared:
-    from calib.vanishing import VanishingOptions, _calibrate_gray
+    from calib.vanishing import VanishingOptions, _calibrate_gray, remember_result
 
     t0 = time.perf_counter()
     n = len(images)
@@ -64,18 +66,32 @@ def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intri
     for k, ft in enumerate(feats):
         if len(ft) < opt.min_features:
             unconstrained[k] = f"only {len(ft)} features (blank or featureless image)"
+    indices = build_indices([ft if k not in unconstrained else None for k, ft in enumerate(feats)])
+    candidates = [(i, j) for i in range(n) for j in range(i + 1, n) if i not in unconstrained and j not in unconstrained]
+
+    def verify(i: int, j: int) -> Callable[[], PairGeometry | None]:
+        return lambda: verify_pair(i, j, feats[i], feats[j], opt.ratio, opt.f_threshold_px, opt.min_pair_inliers,
+                                   opt.seed, indices[i], indices[j])
+
+    # vanishing points of every image that may take part (known intrinsics: centre kept); only the
+    # connected ones are used below - computed here beside the pairs so both cores work
+    lines_wanted = opt.use_lines and opt.estimate_principal_point is not False
+    line_ids = [k for k in range(n) if lines_wanted and k not in unconstrained]
+    line_flag = {k: (False if known_mask[k] else None) for k in line_ids}
+
+    def lines(k: int) -> Callable[[], Any]:
+        return lambda: _calibrate_gray(grays[k], VanishingOptions(), line_flag[k])
+
+    done = run_forked([lines(k) for k in line_ids] + [verify(i, j) for i, j in candidates])
+    line_results = dict(zip(line_ids, done[: len(line_ids)]))
+    for k, vr in line_results.items():
+        remember_result(grays[k], VanishingOptions(), line_flag[k], vr)
     pairs: list[PairGeometry] = []
-    indices = [DescriptorIndex(ft) if k not in unconstrained else None for k, ft in enumerate(feats)]
-    for i in range(n):
-        for j in range(i + 1, n):
-            if i in unconstrained or j in unconstrained:
-                continue
-            pg = verify_pair(i, j, feats[i], feats[j], opt.ratio, opt.f_threshold_px, opt.min_pair_inliers, opt.seed,
-                             indices[i], indices[j])
-            if pg is None:
-                continue
-            pg.focal_i, pg.focal_j = bougnoux_focals(pg.F, tuple(c0[i]), tuple(c0[j]))
-            pairs.append(pg)
+    for (i, j), pg in zip(candidates, done[len(line_ids):]):
+        if pg is None:
+            continue
+        pg.focal_i, pg.focal_j = bougnoux_focals(pg.F, tuple(c0[i]), tuple(c0[j]))
+        pairs.append(pg)
     t2 = time.perf_counter()
     connected = np.zeros(n, dtype=bool)
     general = np.zeros(n, dtype=bool)  # part of at least one pair that is not a homography
@@ -101,17 +117,11 @@ def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intri
                     "multi-view self-calibration is degenerate")
     pairs = [pg for pg in pairs if pg.i not in unconstrained and pg.j not in unconstrained]
     connected &= np.array([k not in unconstrained for k in range(n)])
-    vanishing: dict[int, Any] = {}
-    if opt.use_lines and opt.estimate_principal_point is not False:
-        for k in range(n):
-            if connected[k] and not known_mask[k]:
-                vanishing[k] = _calibrate_gray(grays[k], VanishingOptions(), None)
-            elif connected[k]:
-                vanishing[k] = _calibrate_gray(grays[k], VanishingOptions(), False)
+    vanishing: dict[int, Any] = {k: vr for k, vr in line_results.items() if connected[k]}
     t3 = time.perf_counter()
     prep = Prepared(n, grays, sizes, work, scale, c0, known_mask, f_known, feats, pairs, connected,
                     unconstrained, vanishing)
-    prep.timings = {"features": t1 - t0, "matching": t2 - t1, "lines": t3 - t2}
+    prep.timings = {"features": t1 - t0, "matching_and_lines": t2 - t1, "image_graph": t3 - t2}
     if pairs:
         prep.tracks = Tracks([len(ft) for ft in feats], pairs)
     return prep
