@@ -5,8 +5,9 @@ points per image, one reconstruction per start hypothesis) whose Python overhead
 threads do not help, processes do. `run_forked` runs zero-argument callables in children made with
 POSIX `fork`, so they see the parent's memory (images, features) without pickling it; only the
 results travel back (pickled). Each callable must be deterministic on its own (seeded), so the
-results are exactly those of running them one after the other - which is what happens where fork
-is unavailable or only one CPU is allotted.
+results are those of running them one after the other - which is what happens where fork is
+unavailable or only one CPU is allotted - exactly, except that numba's multithreaded kernels run
+on fewer threads in a child (their float64 reductions then sum in another order).
 
 CPUs allotted (`worker_count`): `CALIB_WORKERS` if set; else 1 inside a daemonic process (a
 multiprocessing pool worker may not fork children); else the CPUs this process may run on, capped
@@ -18,6 +19,8 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import signal
+import sys
 from typing import Callable, Sequence, TypeVar
 
 logger = logging.getLogger(__name__)
@@ -61,8 +64,24 @@ def run_forked(tasks: Sequence[Callable[[], T]], workers: int | None = None) -> 
     if n <= 1 or "fork" not in multiprocessing.get_all_start_methods() or _TASKS is not None:
         return [task() for task in tasks]  # serial (also when already inside a forked task)
     _TASKS = tasks
+    pool = multiprocessing.get_context("fork").Pool(n, initializer=_child_setup, initargs=(n,))
     try:
-        with multiprocessing.get_context("fork").Pool(n) as pool:
-            return pool.map(_run_task, range(len(tasks)), chunksize=1)
+        results = pool.map(_run_task, range(len(tasks)), chunksize=1)
+        pool.close()  # the children exit on their own
+        return results
+    except BaseException:
+        pool.terminate()
+        raise
     finally:
+        pool.join()
         _TASKS = None
+
+
+def _child_setup(n_processes: int) -> None:
+    """In each child: the default SIGTERM action (libraries such as pycolmap install a handler that
+    prints a stack trace), and numba's parallel kernels on this child's share of the threads (the
+    processes share the cores; numba is touched only when the parent has imported it)."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    numba = sys.modules.get("numba")
+    if numba is not None:
+        numba.set_num_threads(max(1, numba.config.NUMBA_NUM_THREADS // n_processes))

@@ -376,6 +376,11 @@ def _kernels():
     return bini_kernels
 
 
+def load_kernels() -> None:
+    """Import numba and the kernels now (before forking worker processes, which then share them)."""
+    _kernels()
+
+
 # --------------------------------------------------------------------------------------------
 # sparse operator with a fixed pattern: A = diag(mass + sum w) - W over an edge list
 # --------------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ import contextlib
 import logging
 import os
 import tempfile
+from functools import partial
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -273,6 +274,24 @@ def _fused_view_meshes(scene, views, max_rel_jump: float = DEFAULT_MAX_REL_JUMP,
                        min_component_faces: int = 20, bini: dict | None = None, integrate: bool = True, **_):
     import trimesh
 
+    from calib.parallel import run_forked
+
+    bini_options = {"max_iter": SCENE_BINI_MAX_ITER, **(bini or {})}
+
+    def integrate_view(k: int):
+        d, valid, _ = views[k]
+        try:
+            return integrated_depth(d, scene.intrinsics[k], valid, **bini_options)
+        except ValueError as exc:
+            return exc
+
+    # the views' integrations are independent: spread over the cores, then fused in order
+    todo = [k for k, v in enumerate(views) if integrate and v[1].any()]
+    if len(todo) > 1:
+        from recon import bini
+
+        bini.load_kernels()  # once here, not in every forked process
+    integrated = dict(zip(todo, run_forked([partial(integrate_view, k) for k in todo])))
     parts = []
     earlier = []
     for k, (d, valid, img) in enumerate(views):
@@ -281,12 +300,10 @@ def _fused_view_meshes(scene, views, max_rel_jump: float = DEFAULT_MAX_REL_JUMP,
             continue
         cam = scene.intrinsics[k]
         T = np.asarray(scene.cam_to_world[k], dtype=np.float64)
-        dk = d
-        if integrate:
-            try:
-                dk = integrated_depth(d, cam, valid, **{"max_iter": SCENE_BINI_MAX_ITER, **(bini or {})})
-            except ValueError as exc:
-                logger.warning("scene mesh: BiNI failed on view %s (%s); using the raw depth", scene.view_names[k], exc)
+        dk = integrated.get(k, d)
+        if isinstance(dk, ValueError):
+            logger.warning("scene mesh: BiNI failed on view %s (%s); using the raw depth", scene.view_names[k], dk)
+            dk = d
         m = depth_to_mesh(dk, cam, img, valid, max_rel_jump)
         if len(m.faces) == 0:
             continue
