@@ -22,10 +22,12 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
 from calib.numdiff import batched_jacobian
+from calib.parallel import run_forked
 
 logger = logging.getLogger(__name__)
 
@@ -204,22 +206,28 @@ def initial_intrinsics(
         x[:, 0] += rng.normal(0.0, 0.3, len(free))
         x[:, 1:3] = rng.uniform(-0.3, 0.3, (len(free), 2))
         starts.append(x.ravel())
-    best = None
     lower = np.tile([math.log(0.1), -1.0, -1.0], len(free))
     upper = np.tile([math.log(10.0), 1.0, 1.0], len(free))
     # few images: dense exact trust region; more: the sparse Jacobian with lsmr
     jac = batched_jacobian(residuals_batch, lower, upper, sparsity if len(free) > 4 else None)
-    for x0 in starts:
+
+    def solve_from(x0: np.ndarray) -> tuple[float, np.ndarray] | None:
         x0 = np.clip(x0, lower + 1e-6, upper - 1e-6)
         try:
             res = least_squares(residuals, x0, jac=jac, bounds=(lower, upper), loss="cauchy", f_scale=3.0,
                                 max_nfev=60, ftol=1e-6, xtol=1e-6)
         except (np.linalg.LinAlgError, ValueError):
-            continue
-        if best is None or res.cost < best.cost:
-            best = res
+            return None
+        return float(res.cost), res.x
+
+    # the starts are independent: spread over the cores; the first of equal costs wins, as in order
+    best = None
+    for sol in run_forked([partial(solve_from, x0) for x0 in starts]):
+        if sol is not None and (best is None or sol[0] < best[0]):
+            best = sol
     if best is None:
         return None
-    f, c = (a[0] for a in unpack(best.x[None]))
-    logger.debug("self-calibration start: cost %.2f over %d starts", best.cost, len(starts))
-    return SelfCalResult(f, c, float(best.cost), len(starts))
+    best_cost, best_x = best
+    f, c = (a[0] for a in unpack(best_x[None]))
+    logger.debug("self-calibration start: cost %.2f over %d starts", best_cost, len(starts))
+    return SelfCalResult(f, c, best_cost, len(starts))
