@@ -45,11 +45,18 @@ def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intri
 
     t0 = time.perf_counter()
     n = len(images)
-    grays, sizes = [], []
-    for img in images:
-        g, W, H = working_gray(img, opt.max_side)
-        grays.append(g)
-        sizes.append((W, H))
+    def load(img: Any) -> Callable[[], tuple[np.ndarray, int, int, Features]]:
+        def run() -> tuple[np.ndarray, int, int, Features]:
+            g, W, H = working_gray(img, opt.max_side)
+            return g, W, H, extract_features(g, opt.max_features)
+
+        return run
+
+    # decoding, downscaling and SIFT of each image: independent, so spread over the cores
+    loaded = run_forked([load(img) for img in images])
+    grays = [g for g, _, _, _ in loaded]
+    sizes = [(W, H) for _, W, H, _ in loaded]
+    feats = [ft for _, _, _, ft in loaded]
     work = [(g.shape[1], g.shape[0]) for g in grays]
     scale = np.array([w / W for (w, _), (W, _) in zip(work, sizes)])
     c0 = np.array([[(w - 1) / 2, (h - 1) / 2] for w, h in work], dtype=np.float64)
@@ -61,7 +68,6 @@ def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intri
         f_known[k] = 0.5 * (kc.fx + kc.fy)
         c0[k] = (kc.cx, kc.cy)
     unconstrained: dict[int, str] = {}
-    feats = [extract_features(g, opt.max_features) for g in grays]
     t1 = time.perf_counter()
     for k, ft in enumerate(feats):
         if len(ft) < opt.min_features:
