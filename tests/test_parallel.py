@@ -51,3 +51,22 @@ def test_worker_count(monkeypatch: pytest.MonkeyPatch) -> None:
     assert parallel.worker_count() == 1
     monkeypatch.delenv("OMP_NUM_THREADS")
     assert parallel.worker_count() == len(os.sched_getaffinity(0))
+
+
+def test_multiview_calibration_identical_in_one_process_and_forked(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The sample scene's multi-view calibration: every piece run in forked processes gives exactly
+    the one-process intrinsics."""
+    from pathlib import Path
+
+    from calib import vanishing
+    from calib.multiview import calibrate_multiview
+
+    images = sorted((Path(__file__).resolve().parents[1] / "data_samples" / "toy_room" / "images").glob("*.png"))[:4]
+    out = {}
+    for workers in ("1", "2"):
+        monkeypatch.setenv("CALIB_WORKERS", workers)
+        vanishing._RESULT_CACHE.clear()
+        res = calibrate_multiview(images)
+        out[workers] = [(c.fx, c.fy, c.cx, c.cy) for c in res.intrinsics]
+    assert out["1"] == out["2"]
+    assert all(k is not None for k in out["2"])
