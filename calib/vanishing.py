@@ -269,6 +269,12 @@ def _endpoint_residuals(
     return np.einsum("...ij,ij->...i", line, p1) / np.maximum(norm, 1e-12)
 
 
+def _exp_or_inf(x: float) -> float:
+    """math.exp, but inf instead of an OverflowError: a trust-region step that far out then gives
+    non-finite residuals, which least_squares rejects (it shrinks the region) instead of aborting."""
+    return math.exp(x) if x < 709.0 else math.inf
+
+
 def _rodrigues(r: np.ndarray) -> np.ndarray:
     theta = float(np.linalg.norm(r))
     if theta < 1e-12:
@@ -303,7 +309,14 @@ def _assign(R: np.ndarray, f: float, cx: float, cy: float, mid, direction, thr, 
     return assign, vps
 
 
-def _refine(
+def _refine(*args: Any, **kwargs: Any) -> _Fit | None:
+    """`_refine_fit` with numpy's overflow warnings off: far-out trial steps of the solver give
+    non-finite residuals, which it rejects; a diverged fit is dropped (None) by `_refine_fit`."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _refine_fit(*args, **kwargs)
+
+
+def _refine_fit(
     seg: np.ndarray,
     geometry,
     f: float,
@@ -333,7 +346,7 @@ def _refine(
 
         def vanishing_points(x: np.ndarray) -> np.ndarray:
             Rx = _rodrigues(x[:3]) @ R
-            fx = scale * math.exp(x[3])
+            fx = scale * _exp_or_inf(x[3])
             ccx, ccy = (x[4] * scale + cx, x[5] * scale + cy) if estimate_pp else (cx, cy)
             K = np.array([[fx, 0, ccx], [0, fx, ccy], [0, 0, 1.0]])
             return (K @ Rx).T
@@ -350,7 +363,7 @@ def _refine(
                             max_nfev=60)
         x = res.x
         R = _rodrigues(x[:3]) @ R
-        f = scale * math.exp(x[3])
+        f = scale * _exp_or_inf(x[3])
         if estimate_pp:
             cx, cy = x[4] * scale + cx, x[5] * scale + cy
         if not (np.isfinite(f) and f > 0):

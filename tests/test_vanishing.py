@@ -164,3 +164,22 @@ def test_repeat_on_the_same_image_reuses_the_result():
     assert again.intrinsics.width == 800
     other = calibrate_vanishing(img, max_side=400, estimate_principal_point=False)
     assert len(vanishing._RESULT_CACHE) == 2 and other.intrinsics is not None
+
+
+def test_far_out_solver_steps_do_not_abort_the_fit(shared_datasets, tmp_path):
+    """castle-P19 view 6 zoomed as in bench_pose_error's centred protocol, seed 4: the robust
+    refinement tries a log-focal step past exp's range. That step must be rejected (inf residuals),
+    not abort the image's calibration (it once raised OverflowError and took the whole multi-view
+    calibration of the set with it)."""
+    from calib import vanishing
+    from pipelines.bench_common import make_bench_scene
+    from pipelines.datasets import load_castle
+
+    assert vanishing._exp_or_inf(710.0) == math.inf and vanishing._exp_or_inf(1.5) == math.exp(1.5)
+    scene_dir, zds = make_bench_scene(load_castle(shared_datasets), [4, 6, 8, 10, 12], tmp_path, "centre",
+                                      1.0, 2.5, 4, 1024)
+    view = next(v for v in zds.views if v.name.startswith("0006"))
+    vanishing._RESULT_CACHE.clear()
+    with np.errstate(over="raise"):  # the guard keeps numpy quiet too
+        res = calibrate_vanishing(view.path)
+    assert res.intrinsics is None or abs(res.intrinsics.fx / view.intrinsics.fx - 1) < 1.0
