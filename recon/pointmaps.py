@@ -269,6 +269,9 @@ def plan_rectification(
         dmin, dmax, x_lo, y_lo, width, height = layout(f)
     num_disp = int(math.ceil((dmax - dmin) / 16.0)) * 16
     num_disp = max(16, min(num_disp, int(math.ceil(opts.max_disparities / 16.0)) * 16))
+    if width <= num_disp:  # OpenCV's SGBM needs a canvas wider than its disparity range
+        raise ValueError(f"views overlap too little after rectification (canvas {width} px wide for a "
+                         f"{num_disp}-px disparity range)")
     return Rectification(Rr1, Rr2, f, -x_lo, dmin - x_lo, -y_lo, width, height, float(dmin), num_disp)
 
 

@@ -179,3 +179,24 @@ def test_max_pairs_per_view_marks_the_rest_sparse_only(scene3):
     kept = {(p.i, p.j) for p in ps.pairs}
     assert len(kept) + len(ps.sparse_only) == 3 and ps.sparse_only
     assert all(ps.geometries[k].ok for k in ps.sparse_only)
+
+
+def test_canvas_narrower_than_the_disparity_range_is_a_reason_not_a_crash():
+    """A pair whose matches span more disparity than the rectified canvas is wide (two views that
+    barely overlap, seen on Herz-Jesu views 1, 4, 7): OpenCV's SGBM would fail allocating a negative
+    size; the rectification refuses it with a reason instead (the pair then falls back to sparse
+    points)."""
+    from recon.features import TwoViewGeometry
+    from recon.pointmaps import plan_rectification
+
+    cam = Intrinsics(60.0, 60.0, 39.5, 29.5, 80, 60)
+    rng = np.random.default_rng(0)
+    p1 = np.column_stack([rng.uniform(40, 79, 200), rng.uniform(0, 59, 200)])
+    p2 = p1 - np.column_stack([rng.uniform(5, 160, 200), np.zeros(200)])  # camera 2 to the right
+    geo = TwoViewGeometry(True, R=np.eye(3), t=np.array([-1.0, 0.0, 0.0]), matches=np.zeros((200, 2), np.int64),
+                          num_matches=200)
+    with pytest.raises(ValueError, match="overlap too little"):
+        plan_rectification(cam, cam, geo, p1, p2, StereoOptions())
+    narrow = p1 - np.column_stack([rng.uniform(5, 20, 200), np.zeros(200)])
+    rect = plan_rectification(cam, cam, geo, p1, narrow, StereoOptions())  # a usual pair still plans
+    assert rect.width > rect.num_disp
