@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from functools import partial
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -40,20 +41,19 @@ class Prepared:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+def _load_and_describe(image: Any, max_side: int, max_features: int) -> tuple[np.ndarray, int, int, Features]:
+    """(working grayscale, input width, input height, SIFT features) of one image."""
+    gray, width, height = working_gray(image, max_side)
+    return gray, width, height, extract_features(gray, max_features)
+
+
 def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intrinsics]) -> Prepared:
     from calib.vanishing import VanishingOptions, _calibrate_gray, remember_result
 
     t0 = time.perf_counter()
     n = len(images)
-    def load(img: Any) -> Callable[[], tuple[np.ndarray, int, int, Features]]:
-        def run() -> tuple[np.ndarray, int, int, Features]:
-            g, W, H = working_gray(img, opt.max_side)
-            return g, W, H, extract_features(g, opt.max_features)
-
-        return run
-
     # decoding, downscaling and SIFT of each image: independent, so spread over the cores
-    loaded = run_forked([load(img) for img in images])
+    loaded = run_forked([partial(_load_and_describe, img, opt.max_side, opt.max_features) for img in images])
     grays = [g for g, _, _, _ in loaded]
     sizes = [(W, H) for _, W, H, _ in loaded]
     feats = [ft for _, _, _, ft in loaded]
@@ -74,21 +74,15 @@ def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intri
             unconstrained[k] = f"only {len(ft)} features (blank or featureless image)"
     indices = build_indices([ft if k not in unconstrained else None for k, ft in enumerate(feats)])
     candidates = [(i, j) for i in range(n) for j in range(i + 1, n) if i not in unconstrained and j not in unconstrained]
-
-    def verify(i: int, j: int) -> Callable[[], PairGeometry | None]:
-        return lambda: verify_pair(i, j, feats[i], feats[j], opt.ratio, opt.f_threshold_px, opt.min_pair_inliers,
-                                   opt.seed, indices[i], indices[j])
-
     # vanishing points of every image that may take part (known intrinsics: centre kept); only the
-    # connected ones are used below - computed here beside the pairs so both cores work
+    # connected ones are used below - computed beside the pair verifications so both cores work
     lines_wanted = opt.use_lines and opt.estimate_principal_point is not False
     line_ids = [k for k in range(n) if lines_wanted and k not in unconstrained]
     line_flag = {k: (False if known_mask[k] else None) for k in line_ids}
-
-    def lines(k: int) -> Callable[[], Any]:
-        return lambda: _calibrate_gray(grays[k], VanishingOptions(), line_flag[k])
-
-    done = run_forked([lines(k) for k in line_ids] + [verify(i, j) for i, j in candidates])
+    done = run_forked(
+        [partial(_calibrate_gray, grays[k], VanishingOptions(), line_flag[k]) for k in line_ids]
+        + [partial(verify_pair, i, j, feats[i], feats[j], opt.ratio, opt.f_threshold_px, opt.min_pair_inliers,
+                   opt.seed, indices[i], indices[j]) for i, j in candidates])
     line_results = dict(zip(line_ids, done[: len(line_ids)]))
     for k, vr in line_results.items():
         remember_result(grays[k], VanishingOptions(), line_flag[k], vr)
