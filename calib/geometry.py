@@ -1,5 +1,6 @@
 """Multi-view geometry shared by calibration, reconstruction, the sample data and the benchmarks:
-linear (DLT) triangulation of points seen by several cameras, and look-at camera poses.
+pinhole camera matrices, linear (DLT) triangulation of points seen by several cameras, and look-at
+camera poses.
 
 Conventions: OpenCV camera axes (x right, y down, z forward); `world_to_cam` is the 3x4 matrix
 [R | t] with x_cam = R X_world + t; normalised image coordinates are ((u - cx) / fx, (v - cy) / fy)
@@ -12,6 +13,17 @@ import math
 from typing import Sequence
 
 import numpy as np
+
+
+def camera_matrices(f: np.ndarray | float, c: np.ndarray) -> np.ndarray:
+    """K of square-pixel pinhole cameras, (..., 3, 3): focals f (...) and principal points c (..., 2),
+    pixels; a scalar f and a (2,) c give one (3, 3) K."""
+    f = np.asarray(f, dtype=np.float64)
+    c = np.asarray(c, dtype=np.float64)
+    K = np.zeros(f.shape + (3, 3))
+    K[..., 0, 0] = K[..., 1, 1] = f
+    K[..., 0, 2], K[..., 1, 2], K[..., 2, 2] = c[..., 0], c[..., 1], 1.0
+    return K
 
 
 def triangulate_linear(points_normalised: np.ndarray, world_to_cam: np.ndarray) -> np.ndarray:

@@ -26,6 +26,7 @@ from functools import partial
 
 import numpy as np
 
+from calib.geometry import camera_matrices
 from calib.numdiff import batched_jacobian
 from calib.parallel import run_forked
 
@@ -154,9 +155,7 @@ def initial_intrinsics(
         """Residuals of m parameter rows at once: (m, 3 * n_free) -> (m, n_residuals)."""
         m = len(X)
         f, c = unpack(X)
-        Ks = np.zeros((m, n, 3, 3))
-        Ks[..., 0, 0] = Ks[..., 1, 1] = f
-        Ks[..., 0, 2], Ks[..., 1, 2], Ks[..., 2, 2] = c[..., 0], c[..., 1], 1.0
+        Ks = camera_matrices(f, c)
         Kinv = np.zeros((m, n, 3, 3))
         Kinv[..., 0, 0] = Kinv[..., 1, 1] = 1.0 / f
         Kinv[..., 0, 2], Kinv[..., 1, 2], Kinv[..., 2, 2] = -c[..., 0] / f, -c[..., 1] / f, 1.0

@@ -92,3 +92,15 @@ def test_look_at_points_the_optical_axis_at_the_target(up):
     Tr = look_at(centre, target, up=up, roll=0.3)
     assert np.allclose(Tr[:3, 2], R[:, 2], atol=1e-12) and np.allclose(Tr[:3, 3], centre)
     assert np.isclose(Tr[:3, 0] @ R[:, 0], np.cos(0.3)) and np.isclose(Tr[:3, 0] @ R[:, 1], np.sin(0.3))
+
+
+def test_camera_matrices_one_and_stacked():
+    from calib.geometry import camera_matrices
+
+    K = camera_matrices(500.0, np.array([319.5, 239.5]))
+    np.testing.assert_array_equal(K, [[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1.0]])
+    f = np.array([[100.0, 200.0], [300.0, 400.0]])
+    c = np.arange(8, dtype=float).reshape(2, 2, 2)
+    Ks = camera_matrices(f, c)
+    assert Ks.shape == (2, 2, 3, 3)
+    np.testing.assert_array_equal(Ks[1, 0], camera_matrices(300.0, c[1, 0]))

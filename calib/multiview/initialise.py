@@ -9,16 +9,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from calib.geometry import camera_matrices
 from calib.multiview.options import MultiViewOptions
 from calib.twoview import PairGeometry, essential_costs
 
 if TYPE_CHECKING:
     from calib.multiview.prepare import Prepared
-
-
-def camera_matrix(f: float, c: np.ndarray) -> np.ndarray:
-    """K of a square-pixel pinhole camera: focal f (px), principal point c = (cx, cy) (px)."""
-    return np.array([[f, 0, c[0]], [0, f, c[1]], [0, 0, 1.0]])
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
@@ -40,14 +36,6 @@ def pair_focal_estimates(n: int, pairs: list[PairGeometry], max_h: float) -> lis
             if fval is not None:
                 est[idx].append((fval, w))
     return est
-
-
-def camera_matrices(f: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) K of square-pixel pinhole cameras: focals f (N,) and principal points c (N, 2), px."""
-    K = np.zeros((len(f), 3, 3))
-    K[:, 0, 0] = K[:, 1, 1] = f
-    K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = c[:, 0], c[:, 1], 1.0
-    return K
 
 
 def consensus_focals(

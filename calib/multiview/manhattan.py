@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from calib.multiview.initialise import camera_matrix
+from calib.geometry import camera_matrices
 from calib.multiview.reconstruction import Reconstruction
 
 if TYPE_CHECKING:
@@ -24,7 +24,7 @@ def manhattan_frame(rec: Reconstruction, lines: dict[int, "VanishingResult"]) ->
         if not rec.registered[i]:
             continue
         total = sum(float(m.sum()) for _, m in vr.candidates) or 1.0
-        Kinv = np.linalg.inv(camera_matrix(rec.f[i], rec.c[i]))
+        Kinv = np.linalg.inv(camera_matrices(rec.f[i], rec.c[i]))
         for v, m in vr.candidates:
             d = rec.R[i].T @ (Kinv @ v)
             dirs.append(d / np.linalg.norm(d))
@@ -72,7 +72,7 @@ def assign_segments(
     else test each segment against the predicted vanishing points (within `angle_deg`)."""
     from calib.vanishing import _segment_geometry, _sin_angle
 
-    K = camera_matrix(f, c)
+    K = camera_matrices(f, c)
     axes_cam = R_cam @ R_M  # columns: Manhattan axes in the camera frame
     seg = vr.segments
     out = -np.ones(0 if seg is None else len(seg), dtype=int)

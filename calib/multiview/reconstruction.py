@@ -9,8 +9,7 @@ import math
 import numpy as np
 
 from calib.bundle import BundleProblem, solve
-from calib.geometry import triangulate_linear
-from calib.multiview.initialise import camera_matrix
+from calib.geometry import camera_matrices, triangulate_linear
 from calib.multiview.options import MultiViewOptions
 from calib.multiview.prepare import Prepared
 from calib.multiview.tracks import Tracks
@@ -168,7 +167,7 @@ def initial_pair(pairs: list[PairGeometry], feats: list[Features], f: np.ndarray
 
     best = None
     for pg in sorted(pairs, key=lambda p: -p.n_inliers)[:8]:
-        K1, K2 = camera_matrix(f[pg.i], c[pg.i]), camera_matrix(f[pg.j], c[pg.j])
+        K1, K2 = camera_matrices(f[pg.i], c[pg.i]), camera_matrices(f[pg.j], c[pg.j])
         E = K2.T @ pg.F @ K1
         x1 = feats[pg.i].keypoints[pg.matches[:, 0]]
         x2 = feats[pg.j].keypoints[pg.matches[:, 1]]
@@ -209,7 +208,7 @@ def register_view(rec: Reconstruction, img: int, f_reliable: bool) -> bool:
     best = None
     for k in factors:
         f = rec.f[img] * k
-        K = camera_matrix(f, rec.c[img])
+        K = camera_matrices(f, rec.c[img])
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
             X, uv, K, None, iterationsCount=2000,
             reprojectionError=rec.opt.loose_threshold_factor * rec.opt.reproj_threshold_px,

@@ -11,8 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from calib.geometry import triangulate_observations
-from calib.multiview.initialise import camera_matrix
+from calib.geometry import camera_matrices, triangulate_observations
 from calib.multiview.options import MultiViewOptions
 from calib.multiview.prepare import Prepared
 from calib.multiview.reconstruction import Reconstruction, reconstruct_incremental
@@ -76,7 +75,7 @@ def consistency_score(prep: Prepared, rec: Reconstruction, R_M: np.ndarray | Non
             continue
         from calib.vanishing import _endpoint_residuals
 
-        K = camera_matrix(rec.f[i], rec.c[i])
+        K = camera_matrices(rec.f[i], rec.c[i])
         vps = (K @ rec.R[i] @ R_M).T
         r = np.min(np.abs(np.stack([_endpoint_residuals(vps, vr.segments, np.full(len(vr.segments), k))
                                     for k in range(3)])), axis=0)
