@@ -309,14 +309,8 @@ def _assign(R: np.ndarray, f: float, cx: float, cy: float, mid, direction, thr, 
     return assign, vps
 
 
-def _refine(*args: Any, **kwargs: Any) -> _Fit | None:
-    """`_refine_fit` with numpy's overflow warnings off: far-out trial steps of the solver give
-    non-finite residuals, which it rejects; a diverged fit is dropped (None) by `_refine_fit`."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        return _refine_fit(*args, **kwargs)
-
-
-def _refine_fit(
+@np.errstate(over="ignore", invalid="ignore")  # far-out trial steps: non-finite residuals, rejected
+def _refine(
     seg: np.ndarray,
     geometry,
     f: float,
@@ -329,7 +323,8 @@ def _refine_fit(
     width: int,
     height: int,
 ) -> _Fit | None:
-    """Robust refinement of (R, f[, c]) over the segments assigned to the Manhattan axes."""
+    """Robust refinement of (R, f[, c]) over the segments assigned to the Manhattan axes; None when
+    too few segments support it or the focal diverges."""
     from scipy.optimize import least_squares
 
     from calib.numdiff import batched_jacobian
