@@ -460,20 +460,13 @@ def pairwise_pointmaps(work: Sequence[Any], pairs: Sequence[tuple[int, int]], op
 
 
 def _components(n: int, edges: Sequence[tuple[int, int]]) -> list[list[int]]:
-    parent = list(range(n))
+    """Connected groups of views 0..n-1 under `edges`, each sorted, largest first (ties: lowest view)."""
+    from scipy.cluster.hierarchy import DisjointSet
 
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
+    sets = DisjointSet(range(n))
     for a, b in edges:
-        parent[find(a)] = find(b)
-    groups: dict[int, list[int]] = {}
-    for k in range(n):
-        groups.setdefault(find(k), []).append(k)
-    return sorted(groups.values(), key=lambda g: (-len(g), g[0]))
+        sets.merge(a, b)
+    return sorted((sorted(g) for g in sets.subsets()), key=lambda g: (-len(g), g[0]))
 
 
 def largest_connected_group(views: Sequence[InputView], pm, skipped: dict[str, str]) -> set[int]:
@@ -504,7 +497,7 @@ def _pairs_for_alignment(pairs: list, views: set[int]) -> list:
     comps = _components(max(views) + 1, [(p.i, p.j) for p in strong])
     if any(views <= set(c) for c in comps):
         logger.info("%d weak pair prediction(s) left out of the alignment (kept for the refinement)",
-                    (len(pairs) - len(strong)) // 1)
+                    len(pairs) - len(strong))
         return strong
     return pairs
 

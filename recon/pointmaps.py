@@ -589,18 +589,11 @@ def select_dense_pairs(n_views: int, geometries: dict[tuple[int, int], TwoViewGe
     for v in range(n_views):
         mine = sorted((s, key) for key, s in ok.items() if v in key)[::-1]
         chosen.update(key for _, key in mine[:k])
-    parent = list(range(n_views))
+    from scipy.cluster.hierarchy import DisjointSet
 
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
+    sets = DisjointSet(range(n_views))
     for key, _ in sorted(ok.items(), key=lambda kv: -kv[1]):  # Kruskal, strongest first
-        ra, rb = find(key[0]), find(key[1])
-        if ra != rb:
-            parent[ra] = rb
+        if sets.merge(*key):
             chosen.add(key)
     return chosen
 

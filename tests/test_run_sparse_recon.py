@@ -364,3 +364,10 @@ def test_learned_depth_source_feeds_the_depth_generator(tmp_path, monkeypatch):
     rep = json.loads((out / "report.json").read_text())
     assert rep["units"] == "metres" and rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.2
     assert rep["options"]["depth_source"] == "dmcalib"
+
+
+def test_view_components_largest_first():
+    from recon.pipeline import _components
+
+    assert _components(7, [(0, 1), (2, 3), (3, 4), (6, 5)]) == [[2, 3, 4], [0, 1], [5, 6]]
+    assert _components(3, []) == [[0], [1], [2]]
