@@ -29,15 +29,22 @@ def two_views():
     return rig, imgs, feats
 
 
-def test_match_features_ratio_and_mutual():
-    rng = np.random.default_rng(0)
-    d = rng.random((300, 128)).astype(np.float32)
+def _permuted_pair(n: int, seed: int, size: tuple[int, int]) -> tuple[Features, Features, np.ndarray]:
+    """n random unit descriptors, and a noisy permuted copy: f2[k] matches f1[perm[k]]."""
+    rng = np.random.default_rng(seed)
+    d = rng.random((n, 128)).astype(np.float32)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    perm = rng.permutation(300)
+    perm = rng.permutation(n)
     noisy = d[perm] + rng.normal(0, 0.002, d.shape).astype(np.float32)
     noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
-    f1 = Features(np.zeros((300, 2)), d, np.ones(300, np.float32), (10, 10))
-    f2 = Features(np.zeros((300, 2)), noisy, np.ones(300, np.float32), (10, 10))
+    f1 = Features(np.zeros((n, 2)), d, np.ones(n, np.float32), size)
+    f2 = Features(np.zeros((n, 2)), noisy, np.ones(n, np.float32), size)
+    return f1, f2, perm
+
+
+def test_match_features_ratio_and_mutual():
+    f1, f2, perm = _permuted_pair(300, 0, (10, 10))
+    noisy = f2.descriptors
     m = match_features(f1, f2, block=64)  # several blocks exercise the running column top-2
     assert len(m) >= 295
     # every match is the true correspondence: f2[k] = f1[perm[k]]
@@ -52,14 +59,8 @@ def test_flann_and_exact_are_two_options_of_one_matcher():
     import calib.twoview
     from calib.features import DescriptorIndex
 
-    rng = np.random.default_rng(1)
-    d = rng.random((400, 128)).astype(np.float32)
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    perm = rng.permutation(400)
-    noisy = d[perm] + rng.normal(0, 0.002, d.shape).astype(np.float32)
-    noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
-    f1 = Features(np.zeros((400, 2)), d, np.ones(400, np.float32), (40, 30))
-    f2 = Features(np.zeros((400, 2)), noisy, np.ones(400, np.float32), (40, 30))
+    f1, f2, perm = _permuted_pair(400, 1, (40, 30))
+    d = f1.descriptors
     assert (f1.width, f1.height) == (40, 30)
     exact = match_features(f1, f2)
     flann = match_features(f1, f2, method="flann")
