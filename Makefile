@@ -19,8 +19,8 @@ $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e ".[dev]"
-	@# compile BiNI's numba kernels once (cached beside the sources), so the first run does not pay it
-	$(BIN)/python -c "from recon import bini; bini.warm_up()"
+	@# compile the numba kernels (BiNI, bundle adjustment) once (cached beside the sources), so the first run does not pay it
+	$(BIN)/python -c "from recon import bini; from calib import bundle; bini.warm_up(); bundle.warm_up()"
 	@touch $@
 
 setup: $(BIN)/.installed

@@ -121,32 +121,50 @@ class BundleReport:
 
 
 # --- residuals and Jacobians ---------------------------------------------------------------------
-def _point_terms(p: BundleProblem, with_jac: bool):
-    R = p.R[p.obs_cam]
-    Xc = np.einsum("kij,kj->ki", R, p.points[p.obs_pt]) + p.t[p.obs_cam]
-    z = Xc[:, 2]
-    f = p.f[p.obs_cam]
-    xn, yn = Xc[:, 0] / z, Xc[:, 1] / z
-    proj = np.column_stack([f * xn + p.c[p.obs_cam, 0], f * yn + p.c[p.obs_cam, 1]])
-    r = (proj - p.obs_uv) / p.sigma_point
-    if not with_jac:
-        return r, z
-    K = len(z)
-    dproj_dXc = np.zeros((K, 2, 3))
-    dproj_dXc[:, 0, 0] = f / z
-    dproj_dXc[:, 0, 2] = -f * xn / z
-    dproj_dXc[:, 1, 1] = f / z
-    dproj_dXc[:, 1, 2] = -f * yn / z
-    RX = Xc - p.t[p.obs_cam]
-    Jc = np.zeros((K, 2, CAM_DOF))
-    Jc[:, :, 0:3] = dproj_dXc @ (-skew(RX))
-    Jc[:, :, 3:6] = dproj_dXc
-    Jc[:, 0, 6] = f * xn
-    Jc[:, 1, 6] = f * yn
-    Jc[:, 0, 7] = 1.0
-    Jc[:, 1, 8] = 1.0
-    Jp = dproj_dXc @ R
-    return r, z, Jc / p.sigma_point, Jp / p.sigma_point
+def _kernels():
+    """The numba kernels (calib.bundle_kernels), imported on first use: numba is slow to import."""
+    from calib import bundle_kernels
+
+    return bundle_kernels
+
+
+def load_kernels() -> None:
+    """Import numba and the kernels now (before forking worker processes, which then share them)."""
+    _kernels()
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's on-disk cache) every kernel on a tiny two-view problem;
+    returns the seconds it took (~3 s the first time on a machine, then well under 1 s). For
+    install scripts."""
+    import time
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-1, -1, 4], [1, 1, 6], (20, 3))
+    R = np.stack([np.eye(3), so3_exp(np.array([0.0, 0.1, 0.0]))])
+    t = np.array([[0.0, 0, 0], [-0.5, 0, 0]])
+    cams = np.repeat([0, 1], 20)
+    ids = np.tile(np.arange(20), 2)
+    Xc = np.einsum("kij,kj->ki", R[cams], pts[ids]) + t[cams]
+    uv = 500.0 * Xc[:, :2] / Xc[:, 2:] + 320.0
+    p = BundleProblem(R, t, np.full(2, 500.0), np.full((2, 2), 320.0), pts + 0.01, cams, ids, uv,
+                      refine_f=np.ones(2, bool), refine_c=np.zeros(2, bool), fixed_pose=np.array([True, False]))
+    solve(p, max_iterations=2)
+    return time.perf_counter() - t0
+
+
+def _point_args(p: BundleProblem) -> tuple:
+    """The problem's point arrays as the kernels take them (contiguous float64 / int64)."""
+    f64 = np.ascontiguousarray
+    return (f64(p.R, dtype=np.float64), f64(p.t, dtype=np.float64), f64(p.f, dtype=np.float64),
+            f64(p.c, dtype=np.float64), f64(p.points, dtype=np.float64), f64(p.obs_cam, dtype=np.int64),
+            f64(p.obs_pt, dtype=np.int64), f64(p.obs_uv, dtype=np.float64))
+
+
+def _point_terms(p: BundleProblem) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2) whitened reprojection residuals and (K,) depths in the camera frames."""
+    return _kernels().point_residuals(*_point_args(p), float(p.sigma_point))
 
 
 def _line_terms(p: BundleProblem, with_jac: bool):
@@ -203,38 +221,31 @@ def _sum_groups(A, values: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Layout:
-    """The observation structure of a problem, fixed during a solve and built once: grouping
-    matrices by camera, by point and (lines) by camera, and per pair of cameras (a <= b) the
-    observation indices of the points both see."""
+    """The observation structure of a problem, fixed during a solve and built once: the
+    observations of each point (CSR: pt_ptr, pt_obs) and the grouping matrix of the line
+    segments by camera."""
 
-    by_cam: object
-    by_pt: object
+    pt_ptr: np.ndarray
+    pt_obs: np.ndarray
     seg_by_cam: object | None
-    shared: list[tuple[int, int, np.ndarray, np.ndarray]]
 
     @classmethod
     def of(cls, p: BundleProblem) -> _Layout:
-        N, M = p.n_cams, len(p.points)
-        table = -np.ones((N, M), dtype=np.int64)
-        table[p.obs_cam, p.obs_pt] = np.arange(len(p.obs_cam))
-        seen = table >= 0
-        shared = []
-        for a in range(N):
-            for b in range(a, N):
-                common = seen[a] & seen[b]
-                if common.any():
-                    shared.append((a, b, table[a, common], table[b, common]))
-        seg_by_cam = _grouping(p.seg_cam, N) if p.has_lines else None
-        return cls(_grouping(p.obs_cam, N), _grouping(p.obs_pt, M), seg_by_cam, shared)
+        obs_pt = np.asarray(p.obs_pt, dtype=np.int64)
+        pt_obs = np.argsort(obs_pt, kind="stable")
+        pt_ptr = np.zeros(len(p.points) + 1, dtype=np.int64)
+        np.cumsum(np.bincount(obs_pt, minlength=len(p.points)), out=pt_ptr[1:])
+        seg_by_cam = _grouping(p.seg_cam, p.n_cams) if p.has_lines else None
+        return cls(pt_ptr, pt_obs, seg_by_cam)
 
 
 def _inv3(H: np.ndarray) -> np.ndarray:
     """Inverse of a stack of 3x3 blocks; singular blocks (a point seen only with ~zero weight)
     get a pseudo-inverse instead of an exception."""
-    try:
-        return np.linalg.inv(H)
-    except np.linalg.LinAlgError:
-        return np.linalg.pinv(H, hermitian=True)
+    out, singular = _kernels().inverse_3x3(np.ascontiguousarray(H, dtype=np.float64))
+    if singular.any():
+        out[singular] = np.linalg.pinv(H[singular], hermitian=True)
+    return out
 
 
 def _cauchy_weights(r_norm: np.ndarray, scale: float) -> np.ndarray:
@@ -246,7 +257,7 @@ def _cauchy_cost(r_norm: np.ndarray, scale: float) -> float:
 
 
 def total_cost(p: BundleProblem) -> float:
-    r, z = _point_terms(p, False)
+    r, z = _point_terms(p)
     cost = _cauchy_cost(np.linalg.norm(r, axis=1), p.robust_scale)
     cost += 1e6 * float(np.sum(z <= 0))  # points behind a camera are not allowed
     if p.has_lines:
@@ -272,19 +283,11 @@ def _normal_equations(p: BundleProblem, layout: _Layout | None = None):
     lay = layout or _Layout.of(p)
     nM = 3 if (p.has_lines and p.refine_manhattan) else 0
     nc = N * CAM_DOF + nM
-    r, z, Jc, Jp = _point_terms(p, True)
-    w = _cauchy_weights(np.linalg.norm(r, axis=1), p.robust_scale)
+    args = _point_args(p)
+    Hcam, gcam, Hpp, gp, Hcp_obs = _kernels().point_normal_equations(*args, float(p.sigma_point),
+                                                                     float(p.robust_scale))
     Hcc = np.zeros((nc, nc))
     gc = np.zeros(nc)
-    # camera-camera blocks from points
-    wJc = Jc * w[:, None, None]
-    wJp = Jp * w[:, None, None]
-    Hcam = _sum_groups(lay.by_cam, np.matmul(wJc.transpose(0, 2, 1), Jc))
-    gcam = _sum_groups(lay.by_cam, np.matmul(wJc.transpose(0, 2, 1), r[:, :, None])[..., 0])
-    # point blocks
-    Hpp = _sum_groups(lay.by_pt, np.matmul(wJp.transpose(0, 2, 1), Jp))
-    gp = _sum_groups(lay.by_pt, np.matmul(wJp.transpose(0, 2, 1), r[:, :, None])[..., 0])
-    Hcp_obs = np.matmul(wJc.transpose(0, 2, 1), Jp)  # (K, 9, 3) per observation
     if p.has_lines:
         rl, Jlc, Jlm = _line_terms(p, True)
         wl = _cauchy_weights(np.abs(rl), p.robust_scale)
@@ -310,39 +313,32 @@ def _normal_equations(p: BundleProblem, layout: _Layout | None = None):
 
 class _Schur:
     """Reduced camera system S = Hcc - Hcp Hpp^-1 Hpc and the products the solver needs, from the
-    per-observation (camera, point) blocks: S is accumulated per pair of cameras over the points
-    they share (one BLAS product per pair)."""
+    per-observation (camera, point) blocks (numba kernels over each point's observations)."""
 
     def __init__(self, p: BundleProblem, Hcc: np.ndarray, Hcp_obs: np.ndarray, Hpp_inv: np.ndarray,
                  layout: _Layout | None = None):
-        self.p, self.Hcp_obs, self.Hpp_inv = p, Hcp_obs, Hpp_inv
-        self.layout = layout or _Layout.of(p)
-        self.Y_obs = np.matmul(Hcp_obs, Hpp_inv[p.obs_pt])  # (K, 9, 3)
+        self.p, self.Hcp_obs, self.Hpp_inv = p, Hcp_obs, np.ascontiguousarray(Hpp_inv)
+        layout = layout or _Layout.of(p)
+        self.obs_cam = np.ascontiguousarray(p.obs_cam, dtype=np.int64)
+        self.obs_pt = np.ascontiguousarray(p.obs_pt, dtype=np.int64)
+        self.Y_obs, sub = _kernels().schur_products(Hcp_obs, self.Hpp_inv, self.obs_cam, self.obs_pt,
+                                                    layout.pt_ptr, layout.pt_obs, p.n_cams)
         S = Hcc.copy()
-        for a, b, ia, ib in self.layout.shared:
-            Ya = self.Y_obs[ia].transpose(1, 0, 2).reshape(CAM_DOF, -1)
-            Hb = Hcp_obs[ib].transpose(1, 0, 2).reshape(CAM_DOF, -1)
-            block = Ya @ Hb.T
-            S[a * CAM_DOF : (a + 1) * CAM_DOF, b * CAM_DOF : (b + 1) * CAM_DOF] -= block
-            if b != a:
-                S[b * CAM_DOF : (b + 1) * CAM_DOF, a * CAM_DOF : (a + 1) * CAM_DOF] -= block.T
+        S[: sub.shape[0], : sub.shape[1]] -= sub
         self.S = S
 
     def reduced_gradient(self, gc: np.ndarray, gp: np.ndarray) -> np.ndarray:
         """gc - Hcp Hpp^-1 gp."""
-        p = self.p
-        N = p.n_cams
+        N = self.p.n_cams
         out = gc.copy()
-        yg = np.matmul(self.Y_obs, gp[p.obs_pt][:, :, None])[..., 0]  # (K, 9)
-        out[: N * CAM_DOF] -= _sum_groups(self.layout.by_cam, yg).reshape(-1)
+        out[: N * CAM_DOF] -= _kernels().reduced_camera_gradient(self.Y_obs, gp, self.obs_cam, self.obs_pt,
+                                                                 N).reshape(-1)
         return out
 
     def point_step(self, gp: np.ndarray, dcam: np.ndarray) -> np.ndarray:
         """dX_j = -Hpp_j^-1 (gp_j + Hpc_j dc)."""
-        p = self.p
-        hd = np.matmul(self.Hcp_obs.transpose(0, 2, 1), dcam[p.obs_cam][:, :, None])[..., 0]  # (K, 3)
-        rhs = gp + _sum_groups(self.layout.by_pt, hd)
-        return -np.einsum("mij,mj->mi", self.Hpp_inv, rhs)
+        return _kernels().point_steps(self.Hcp_obs, self.Hpp_inv, gp, np.ascontiguousarray(dcam), self.obs_cam,
+                                      self.obs_pt)
 
 
 def _schur(p: BundleProblem, Hcc, Hcp_obs, Hpp_inv, layout: _Layout | None = None):
@@ -450,7 +446,7 @@ def intrinsics_covariance(p: BundleProblem, layout: _Layout | None = None) -> np
         return np.full((N, 3, 3), np.inf)
     keep = evals > 1e-10 * max(float(evals.max()), 1e-300)
     cov_f = (evecs[:, keep] / evals[keep]) @ evecs[:, keep].T / np.outer(d, d)
-    r, _ = _point_terms(p, False)
+    r, _ = _point_terms(p)
     rn = np.linalg.norm(r, axis=1)
     inl = rn < 3 * p.robust_scale
     dof = max(1, 2 * int(inl.sum()) - int(free_full.sum()) - 3 * len(p.points))
@@ -473,7 +469,7 @@ def intrinsics_covariance(p: BundleProblem, layout: _Layout | None = None) -> np
 
 
 def _report(p: BundleProblem, initial: float, final: float, iterations: int) -> BundleReport:
-    r, _ = _point_terms(p, False)
+    r, _ = _point_terms(p)
     rn = np.linalg.norm(r, axis=1) * p.sigma_point
     inl = rn < 3 * p.robust_scale * p.sigma_point
     N = p.n_cams
@@ -497,7 +493,7 @@ def _report(p: BundleProblem, initial: float, final: float, iterations: int) -> 
 
 def point_residuals_px(p: BundleProblem) -> np.ndarray:
     """(K,) reprojection error norms in pixels (inf for points behind the camera)."""
-    r, z = _point_terms(p, False)
+    r, z = _point_terms(p)
     out = np.linalg.norm(r, axis=1) * p.sigma_point
     out[z <= 0] = np.inf
     return out

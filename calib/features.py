@@ -147,21 +147,18 @@ def _match_flann(f1: Features, f2: Features, ratio: float, mutual: bool, index_1
         index_1 = index_1 or built[0]
         index_2 = index_2 or built[1]
     ab = index_2.knn(f1.descriptors, 2)
-    back = None
-    if mutual:
-        ba = index_1.knn(f2.descriptors, 1)
+    out = np.asarray([(m.queryIdx, m.trainIdx) for m, n in (p for p in ab if len(p) == 2)
+                      if m.distance < ratio * n.distance], dtype=np.int64).reshape(-1, 2)
+    if mutual and len(out):
+        # the reverse nearest neighbour of the matched f2 descriptors only: each query is searched
+        # on its own, so this is what querying all of f2 would give, at a fraction of the cost
+        targets = np.unique(out[:, 1])
         back = np.full(len(f2), -1)
-        for m in ba:
+        for q, m in zip(targets, index_1.knn(f2.descriptors[targets], 1)):
             if m:
-                back[m[0].queryIdx] = m[0].trainIdx
-    out = []
-    for pair in ab:
-        if len(pair) < 2:
-            continue
-        m, n = pair
-        if m.distance < ratio * n.distance and (back is None or back[m.trainIdx] == m.queryIdx):
-            out.append((m.queryIdx, m.trainIdx))
-    return np.asarray(out, dtype=np.int64).reshape(-1, 2)
+                back[q] = m[0].trainIdx
+        out = out[back[out[:, 1]] == out[:, 0]]
+    return out
 
 
 def _match_exact(d1: np.ndarray, d2: np.ndarray, ratio: float, mutual: bool, block: int) -> np.ndarray:

@@ -5,7 +5,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from calib.bundle import BundleProblem, _apply_step, _line_terms, _point_terms, so3_exp, solve
+from calib.bundle import (
+    BundleProblem,
+    _apply_step,
+    _kernels,
+    _line_terms,
+    _normal_equations,
+    _point_args,
+    _point_terms,
+    _Schur,
+    so3_exp,
+    solve,
+)
 
 
 def _scene(seed=0, n_cams=4, n_pts=400, lines=True, noise=0.0):
@@ -63,10 +74,74 @@ def _problem(truth, data, rng, perturb=True, refine_c=True):
     )
 
 
-def test_analytic_jacobians_match_finite_differences():
+def _numeric_point_jacobians(p, eps=1e-6):
+    """(K, 2, 9) camera and (K, 2, 3) point Jacobians of the whitened residuals by forward differences."""
+    r, _ = _point_terms(p)
+    n = p.n_cams
+    Jc = np.zeros((len(r), 2, 9))
+    Jp = np.zeros((len(r), 2, 3))
+    for k in range(9):
+        q = p.copy()
+        d = np.zeros((n, 9))
+        d[:, k] = eps
+        _apply_step(q, d, None, np.zeros_like(p.points))
+        Jc[:, :, k] = (_point_terms(q)[0] - r) / eps
+    for k in range(3):
+        q = p.copy()
+        dp = np.zeros_like(p.points)
+        dp[:, k] = eps
+        _apply_step(q, np.zeros((n, 9)), None, dp)
+        Jp[:, :, k] = (_point_terms(q)[0] - r) / eps
+    return r, Jc, Jp
+
+
+def test_normal_equation_blocks_match_finite_difference_jacobians():
+    truth, data = _scene(n_pts=120)
+    p = _problem(truth, data, np.random.default_rng(1))
+    p.sigma_point = 0.7
+    r, Jc, Jp = _numeric_point_jacobians(p)
+    w = 1.0 / (1.0 + (np.linalg.norm(r, axis=1) / p.robust_scale) ** 2)
+    Hcam, gcam, Hpp, gp, Hcp = _kernels().point_normal_equations(*_point_args(p), p.sigma_point, p.robust_scale)
+    for i in range(p.n_cams):
+        s = p.obs_cam == i
+        ref = np.einsum("k,kua,kub->ab", w[s], Jc[s], Jc[s])
+        assert np.allclose(Hcam[i], ref, rtol=1e-4, atol=1e-4 * np.abs(ref).max())
+        refg = np.einsum("k,kua,ku->a", w[s], Jc[s], r[s])
+        assert np.allclose(gcam[i], refg, rtol=1e-4, atol=1e-4 * np.abs(refg).max())
+    refp = np.zeros_like(Hpp)
+    np.add.at(refp, p.obs_pt, np.einsum("k,kua,kub->kab", w, Jp, Jp))
+    assert np.allclose(Hpp, refp, rtol=1e-4, atol=1e-4 * np.abs(refp).max())
+    refgp = np.zeros_like(gp)
+    np.add.at(refgp, p.obs_pt, np.einsum("k,kua,ku->ka", w, Jp, r))
+    assert np.allclose(gp, refgp, rtol=1e-4, atol=1e-4 * np.abs(refgp).max())
+    refcp = np.einsum("k,kua,kub->kab", w, Jc, Jp)
+    assert np.allclose(Hcp, refcp, rtol=1e-4, atol=1e-4 * np.abs(refcp).max())
+
+
+def test_schur_reduction_equals_dense_elimination_of_the_points():
+    truth, data = _scene(n_pts=60, lines=False)
+    p = _problem(truth, data, np.random.default_rng(5))
+    Hcc, gc, Hcp_obs, Hpp, gp, nM = _normal_equations(p)
+    Hpp_inv = np.linalg.inv(Hpp + 1e-3 * np.eye(3))
+    sc = _Schur(p, Hcc, Hcp_obs, Hpp_inv)
+    N, M = p.n_cams, len(p.points)
+    Hcp = np.zeros((9 * N, 3 * M))  # dense camera-point block
+    for k, (i, j) in enumerate(zip(p.obs_cam, p.obs_pt)):
+        Hcp[9 * i : 9 * i + 9, 3 * j : 3 * j + 3] += Hcp_obs[k]
+    Binv = np.zeros((3 * M, 3 * M))
+    for j in range(M):
+        Binv[3 * j : 3 * j + 3, 3 * j : 3 * j + 3] = Hpp_inv[j]
+    assert np.allclose(sc.S, Hcc - Hcp @ Binv @ Hcp.T, rtol=1e-9, atol=1e-9 * np.abs(Hcc).max())
+    assert np.allclose(sc.reduced_gradient(gc, gp), gc - Hcp @ Binv @ gp.reshape(-1), rtol=1e-9,
+                       atol=1e-9 * np.abs(gc).max())
+    dcam = np.random.default_rng(6).normal(size=(N, 9))
+    ref = -(Binv @ (gp.reshape(-1) + Hcp.T @ dcam.reshape(-1))).reshape(M, 3)
+    assert np.allclose(sc.point_step(gp, dcam), ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+
+
+def test_line_jacobians_match_finite_differences():
     truth, data = _scene()
     p = _problem(truth, data, np.random.default_rng(1))
-    r, _, Jc, Jp = _point_terms(p, True)
     rl, Jlc, Jlm = _line_terms(p, True)
     eps = 1e-6
     n = p.n_cams
@@ -75,8 +150,6 @@ def test_analytic_jacobians_match_finite_differences():
         d = np.zeros((n, 9))
         d[:, k] = eps
         _apply_step(q, d, None, np.zeros_like(p.points))
-        num = (_point_terms(q, False)[0] - r) / eps
-        assert np.allclose(num, Jc[:, :, k], rtol=1e-3, atol=1e-3 * np.abs(Jc[:, :, k]).max())
         numl = (_line_terms(q, False) - rl) / eps
         assert np.allclose(numl, Jlc[:, k], atol=1e-3 * max(1e-9, np.abs(Jlc[:, k]).max()))
     for k in range(3):
@@ -85,11 +158,6 @@ def test_analytic_jacobians_match_finite_differences():
         dM[k] = eps
         _apply_step(q, np.zeros((n, 9)), dM, np.zeros_like(p.points))
         assert np.allclose((_line_terms(q, False) - rl) / eps, Jlm[:, k], atol=1e-3 * np.abs(Jlm[:, k]).max())
-        q = p.copy()
-        dp = np.zeros_like(p.points)
-        dp[:, k] = eps
-        _apply_step(q, np.zeros((n, 9)), None, dp)
-        assert np.allclose((_point_terms(q, False)[0] - r) / eps, Jp[:, :, k], atol=1e-3 * np.abs(Jp[:, :, k]).max())
 
 
 def test_noise_free_data_recover_every_camera_exactly():
@@ -126,3 +194,15 @@ def test_fixed_intrinsics_stay_fixed_and_report_infinite_sigma():
     assert np.array_equal(p.c, c_before) and p.f[1] == f1
     assert np.isinf(rep.intrinsics_cov[1, 0, 0]) and np.isinf(rep.intrinsics_cov[0, 1, 1])
     assert np.isfinite(rep.intrinsics_cov[2, 0, 0]) and rep.rms_point < 0.6
+
+
+def test_block_inverse_matches_lapack_and_falls_back_to_the_pseudo_inverse():
+    from calib.bundle import _inv3
+
+    A = np.random.default_rng(7).normal(size=(50, 3, 3))
+    H = A @ A.transpose(0, 2, 1) + 1e-3 * np.eye(3)
+    H[3] = np.diag([2.0, 0.0, 0.0])  # singular: pseudo-inverse
+    ref = np.linalg.inv(np.delete(H, 3, axis=0))
+    out = _inv3(H)
+    assert np.allclose(np.delete(out, 3, axis=0), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    assert np.allclose(out[3], np.diag([0.5, 0.0, 0.0]))

@@ -9,6 +9,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from calib.bundle import load_kernels
 from calib.camera import Intrinsics
 from calib.multiview.initialise import initial_hypotheses
 from calib.multiview.options import MultiViewOptions
@@ -49,6 +50,7 @@ def calibrate_multiview(
             f[k], c[k] = 0.5 * (kc.fx + kc.fy), (kc.cx, kc.cy)
         hyps.append(("initial", f, c, np.ones(n, dtype=bool)))
     t_init = time.perf_counter()
+    load_kernels()  # numba imported once here, not in every forked process
     # the hypotheses are independent (each seeds its own generator): one per core
     runs = run_forked([partial(_run_detached, prep, name, f, c, has_f, opt) for name, f, c, has_f in hyps])
     results: list[Hypothesis] = [hyp for hyp, _ in runs if hyp is not None]
