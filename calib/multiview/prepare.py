@@ -41,22 +41,32 @@ class Prepared:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def _load_and_describe(image: Any, max_side: int, max_features: int) -> tuple[np.ndarray, int, int, Features]:
-    """(working grayscale, input width, input height, SIFT features) of one image."""
+def _load_and_describe(image: Any, max_side: int, max_features: int, line_flag: "bool | None | str"
+                       ) -> tuple[np.ndarray, int, int, Features, Any]:
+    """(working grayscale, input width, input height, SIFT features, vanishing-point result or None)
+    of one image; line_flag: the `estimate_principal_point` of its vanishing points, "skip" for none."""
+    from calib.vanishing import VanishingOptions, _calibrate_gray
+
     gray, width, height = working_gray(image, max_side)
-    return gray, width, height, extract_features(gray, max_features)
+    lines = None if line_flag == "skip" else _calibrate_gray(gray, VanishingOptions(), line_flag)
+    return gray, width, height, extract_features(gray, max_features), lines
 
 
 def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intrinsics]) -> Prepared:
-    from calib.vanishing import VanishingOptions, _calibrate_gray, remember_result
+    from calib.vanishing import VanishingOptions, remember_result
 
     t0 = time.perf_counter()
     n = len(images)
-    # decoding, downscaling and SIFT of each image: independent, so spread over the cores
-    loaded = run_forked([partial(_load_and_describe, img, opt.max_side, opt.max_features) for img in images])
-    grays = [g for g, _, _, _ in loaded]
-    sizes = [(W, H) for _, W, H, _ in loaded]
-    feats = [ft for _, _, _, ft in loaded]
+    # vanishing points of every image that may take part (known intrinsics: centre kept); only the
+    # connected ones are used below
+    lines_wanted = opt.use_lines and opt.estimate_principal_point is not False
+    line_flag = {k: (False if k in known else None) if lines_wanted else "skip" for k in range(n)}
+    # decoding, downscaling, SIFT and line segments of each image: independent, so spread over the cores
+    loaded = run_forked([partial(_load_and_describe, img, opt.max_side, opt.max_features, line_flag[k])
+                         for k, img in enumerate(images)])
+    grays = [g for g, _, _, _, _ in loaded]
+    sizes = [(W, H) for _, W, H, _, _ in loaded]
+    feats = [ft for _, _, _, ft, _ in loaded]
     work = [(g.shape[1], g.shape[0]) for g in grays]
     scale = np.array([w / W for (w, _), (W, _) in zip(work, sizes)])
     c0 = np.array([[(w - 1) / 2, (h - 1) / 2] for w, h in work], dtype=np.float64)
@@ -74,20 +84,13 @@ def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intri
             unconstrained[k] = f"only {len(ft)} features (blank or featureless image)"
     indices = build_indices([ft if k not in unconstrained else None for k, ft in enumerate(feats)])
     candidates = [(i, j) for i in range(n) for j in range(i + 1, n) if i not in unconstrained and j not in unconstrained]
-    # vanishing points of every image that may take part (known intrinsics: centre kept); only the
-    # connected ones are used below - computed beside the pair verifications so both cores work
-    lines_wanted = opt.use_lines and opt.estimate_principal_point is not False
-    line_ids = [k for k in range(n) if lines_wanted and k not in unconstrained]
-    line_flag = {k: (False if known_mask[k] else None) for k in line_ids}
-    done = run_forked(
-        [partial(_calibrate_gray, grays[k], VanishingOptions(), line_flag[k]) for k in line_ids]
-        + [partial(verify_pair, i, j, feats[i], feats[j], opt.ratio, opt.f_threshold_px, opt.min_pair_inliers,
-                   opt.seed, indices[i], indices[j]) for i, j in candidates])
-    line_results = dict(zip(line_ids, done[: len(line_ids)]))
+    line_results = {k: loaded[k][4] for k in range(n) if lines_wanted and k not in unconstrained}
     for k, vr in line_results.items():
         remember_result(grays[k], VanishingOptions(), line_flag[k], vr)
+    done = run_forked([partial(verify_pair, i, j, feats[i], feats[j], opt.ratio, opt.f_threshold_px,
+                               opt.min_pair_inliers, opt.seed, indices[i], indices[j]) for i, j in candidates])
     pairs: list[PairGeometry] = []
-    for (i, j), pg in zip(candidates, done[len(line_ids):]):
+    for (i, j), pg in zip(candidates, done):
         if pg is None:
             continue
         pg.focal_i, pg.focal_j = bougnoux_focals(pg.F, tuple(c0[i]), tuple(c0[j]))
@@ -121,7 +124,7 @@ def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intri
     t3 = time.perf_counter()
     prep = Prepared(n, grays, sizes, work, scale, c0, known_mask, f_known, feats, pairs, connected,
                     unconstrained, vanishing)
-    prep.timings = {"features": t1 - t0, "matching_and_lines": t2 - t1, "image_graph": t3 - t2}
+    prep.timings = {"features_and_lines": t1 - t0, "matching": t2 - t1, "image_graph": t3 - t2}
     if pairs:
         prep.tracks = Tracks([len(ft) for ft in feats], pairs)
     return prep
