@@ -214,26 +214,49 @@ def run_all(args: argparse.Namespace, rows: list[str], measure: Measure, logger:
     (dataset, seed, row) run is one task of pipelines.batch (its own copy of the setting's scene);
     the records come back in the serial order."""
     seeds = parse_seeds(args.seeds)
-    records: list[dict[str, Any]] = []
     engine = engine_options(args)
     if engine is None:
+        records: list[dict[str, Any]] = []
         for name in args.datasets:
             for seed in seeds:
                 records += bench_setting(name, seed, args, rows, measure, logger, prefix, require_poses)
         return seeds, records
-    from pipelines.batch import Task, run_tasks
+    groups = _run_batched([("", args)], rows, measure, logger, prefix, require_poses, engine)
+    return seeds, groups[0]
 
-    tasks = [Task(f"{name}/seed {seed}/{row}", bench_setting,
-                  (name, seed, args, [row], measure, logger, prefix, require_poses), {"tag": row})
-             for name in args.datasets for seed in seeds for row in rows]
+
+def _setting_tasks(tag: str, args: argparse.Namespace, rows: list[str], measure: Measure, logger: logging.Logger,
+                   prefix: str, require_poses: bool) -> list:
+    """One pipelines.batch task per (dataset, seed, row) of one setting; keys start with `tag`."""
+    from pipelines.batch import Task
+
+    return [Task(f"{tag}{name}/seed {seed}/{row}", bench_setting,
+                 (name, seed, args, [row], measure, logger, prefix, require_poses), {"tag": row})
+            for name in args.datasets for seed in parse_seeds(args.seeds) for row in rows]
+
+
+def _run_batched(settings: list[tuple[str, argparse.Namespace]], rows: list[str], measure: Measure,
+                 logger: logging.Logger, prefix: str, require_poses: bool, engine) -> list[list[dict[str, Any]]]:
+    """The runs of several settings ((key tag, arguments) each) as ONE batch: one Ray start-up, and
+    the cores stay busy across settings. -> each setting's records, in the serial order."""
+    from pipelines.batch import run_tasks
+
+    per_setting = [_setting_tasks(tag, sub, rows, measure, logger, prefix, require_poses) for tag, sub in settings]
+    tasks = [t for group in per_setting for t in group]
     run = run_tasks(tasks, engine, desc=prefix.strip("_"))
-    for res in run.results:
-        if not res.ok:  # a setting that cannot be set up (no such dataset, no poses): fatal, as serially
-            raise UserError(f"{res.key}: {res.error}")
-        records += res.value
+    by_key = {res.key: res for res in run.results}
+    out: list[list[dict[str, Any]]] = []
+    for group in per_setting:
+        records: list[dict[str, Any]] = []
+        for t in group:
+            res = by_key[t.key]
+            if not res.ok:  # a setting that cannot be set up (no such dataset, no poses): fatal, as serially
+                raise UserError(f"{res.key}: {res.error}")
+            records += res.value
+        out.append(records)
     logger.info("%d runs on %d Ray slots in %.1f s (Ray start-up %.1f s)", len(tasks), run.slots, run.wall_s,
                 run.startup_s)
-    return seeds, records
+    return out
 
 
 def group_runs(records: list[dict[str, Any]]) -> dict[tuple[str, str], list[dict[str, Any]]]:
@@ -318,17 +341,29 @@ def dataset_view_count(name: str) -> int | None:
 
 def run_suite(args: argparse.Namespace, rows: list[str], measure: Measure, logger: logging.Logger,
               prefix: str, require_poses: bool = True) -> tuple[list[SuiteSetting], list[dict[str, Any]]]:
-    """Every setting of `args.suite` x its seeds through `run_all`; each record gets its setting's label."""
+    """Every setting of `args.suite` x its seeds; each record gets its setting's label. With an
+    engine (--workers / --address) every run of every setting goes into one batch."""
     spec = SUITES[args.suite]
     settings = suite_settings(args.suite, dataset_view_count)
-    records: list[dict[str, Any]] = []
+    subs: list[argparse.Namespace] = []
     for st in settings:
         sub = argparse.Namespace(**vars(args))
         sub.datasets, sub.views, sub.step, sub.zoom, sub.first = [st.dataset], st.views, st.step, st.zoom, None
         sub.seeds = args.seeds if args.seeds_given else spec["seeds"]
         sub.max_side = args.max_side if args.max_side_given else spec["max_side"]
-        logger.info("suite %s: %s, seeds %s, %d px", args.suite, st.label, sub.seeds, sub.max_side)
-        _, recs = run_all(sub, rows, measure, logger, prefix, require_poses)
+        subs.append(sub)
+    engine = engine_options(args)
+    if engine is None:
+        groups = []
+        for st, sub in zip(settings, subs):
+            logger.info("suite %s: %s, seeds %s, %d px", args.suite, st.label, sub.seeds, sub.max_side)
+            groups.append(run_all(sub, rows, measure, logger, prefix, require_poses)[1])
+    else:
+        logger.info("suite %s: %d settings in one batch", args.suite, len(settings))
+        groups = _run_batched([(st.label + "/", sub) for st, sub in zip(settings, subs)], rows, measure, logger,
+                              prefix, require_poses, engine)
+    records: list[dict[str, Any]] = []
+    for st, sub, recs in zip(settings, subs, groups):
         for r in recs:
             r["setting"] = st.label
             r["max_side"] = sub.max_side

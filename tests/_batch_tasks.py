@@ -91,3 +91,10 @@ class GroundTruthDepth:
         (self.root / "calls" / f"{os.getpid()}-{len(list((self.root / 'calls').iterdir()))}.txt").write_text(
             f"{len(items)} {domain}")
         return [self.by_pixels[self._key(rgb)] for rgb, _ in items]
+
+
+def suite_measure(ctx, row: str, rec: dict) -> str:
+    """A stand-in for a benchmark's measure: records what the run was given."""
+    rec.update(registered=len(ctx.view_names), ok=True, max_rel_rot_deg=float(ctx.seed), zoom_seen=ctx.args.zoom,
+               size_seen=ctx.args.max_side, views_seen=list(ctx.view_names))
+    return "ok"

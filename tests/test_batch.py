@@ -118,3 +118,26 @@ def test_benchmark_runs_on_the_engine_equal_the_serial_ones(ray_cpus, tmp_path):
     assert ray_["runs"][0]["registered"] == 3 and ray_["runs"][0]["max_rel_rot_deg"] < 0.5
     assert _strip_times(ray_["runs"]) == _strip_times(serial["runs"])
     assert _strip_times(ray_["summary"]) == _strip_times(serial["summary"])
+
+
+def test_a_suite_on_ray_is_one_batch_with_the_serial_records(ray_cpus, caplog):  # noqa: F811
+    import logging
+
+    from pipelines import bench_pose_error as bpe
+    from pipelines.bench_common import run_suite
+
+    def suite_args(*extra: str):
+        args = bpe.build_parser().parse_args(["--suite", "quick", "--seeds", "0,1", "-q", *extra])
+        args.seeds_given, args.max_side_given = True, False
+        return args
+
+    log = logging.getLogger("test_suite")
+    settings, serial = run_suite(suite_args(), ["ours-gt", "ours-calib"], bt.suite_measure, log, "bench_t_")
+    with caplog.at_level(logging.INFO, logger="test_suite"):
+        _, batched = run_suite(suite_args("--workers", "2"), ["ours-gt", "ours-calib"], bt.suite_measure, log,
+                               "bench_t_")
+    assert len(serial) == len(settings) * 2 * 2 and settings
+    assert [{k: v for k, v in r.items() if k != "seconds"} for r in batched] == [
+        {k: v for k, v in r.items() if k != "seconds"} for r in serial]
+    assert serial[0]["setting"] == settings[0].label and serial[0]["size_seen"] == 512
+    assert sum("runs on 2 Ray slots" in m for m in caplog.messages) == 1  # one batch, not one per setting
