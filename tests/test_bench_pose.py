@@ -177,3 +177,20 @@ def test_suite_summary_worst_median_and_peer_check():
     md = bpe.suite_markdown(list(s.values()), recs, "t")
     assert "| d | ours (fixed K from calib) | 3 | 3/3 | 2.000 | 0.500 |" in md
     assert "| d 3 views | 2.000 / 2.00 / 3/3 | 1.000 / 1.00 / 2/3 |" in md
+
+
+def test_quick_suite_runs_end_to_end_and_reports_worst_median_and_the_peer(tmp_path):
+    """`bench_pose_error --suite quick` as CI runs it: the sample scene (always) and Herz-Jesu 0,3,6
+    (with ../shared); our three rows per setting, the summary and the markdown."""
+    out = tmp_path / "quick.json"
+    assert bpe.main(["--suite", "quick", "--json", str(out), "--markdown", str(tmp_path / "quick.md"), "-q"]) == 0
+    data = json.loads(out.read_text())
+    runs = {(r["setting"], r["row"]): r for r in data["runs"]}
+    toy = "toy_room 3 views consecutive, centre"
+    assert {row for s, row in runs if s == toy} == {"ours-calib", "ours-gt", "pycolmap"}
+    assert runs[(toy, "ours-gt")]["registered"] == 3 and runs[(toy, "ours-gt")]["max_rel_rot_deg"] < 0.5
+    assert runs[(toy, "ours-calib")]["registered"] == 3
+    summary = {(s["dataset"], s["row"]): s for s in data["summary"]}
+    assert "worse_than_peer" in summary[("toy_room", "ours-calib")]
+    md = (tmp_path / "quick.md").read_text()
+    assert "worst run / median run" in md and "toy_room" in md
