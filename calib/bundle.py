@@ -13,7 +13,8 @@ Residuals (pixels, divided by their sigma):
   are what separates a principal-point shift from a rotation.
 
 Solver: Levenberg-Marquardt on the reduced camera system (Schur complement of the 3x3 point
-blocks), analytic Jacobians, Cauchy IRLS weights. The gauge is fixed by holding camera
+blocks), analytic Jacobians, Cauchy IRLS weights; the point terms and the reduction run in numba
+kernels (calib.bundle_kernels). The gauge is fixed by holding camera
 `reference` (pose) constant; the remaining scale freedom is absorbed by the damping and does not
 affect intrinsics. `covariance=True` returns the marginal covariance of each camera's
 (log f, cx, cy) from the inverse of the undamped reduced system.
@@ -156,10 +157,10 @@ def warm_up() -> float:
 
 def _point_args(p: BundleProblem) -> tuple:
     """The problem's point arrays as the kernels take them (contiguous float64 / int64)."""
-    f64 = np.ascontiguousarray
-    return (f64(p.R, dtype=np.float64), f64(p.t, dtype=np.float64), f64(p.f, dtype=np.float64),
-            f64(p.c, dtype=np.float64), f64(p.points, dtype=np.float64), f64(p.obs_cam, dtype=np.int64),
-            f64(p.obs_pt, dtype=np.int64), f64(p.obs_uv, dtype=np.float64))
+    c = np.ascontiguousarray
+    return (c(p.R, dtype=np.float64), c(p.t, dtype=np.float64), c(p.f, dtype=np.float64), c(p.c, dtype=np.float64),
+            c(p.points, dtype=np.float64), c(p.obs_cam, dtype=np.int64), c(p.obs_pt, dtype=np.int64),
+            c(p.obs_uv, dtype=np.float64))
 
 
 def _point_terms(p: BundleProblem) -> tuple[np.ndarray, np.ndarray]:
