@@ -41,15 +41,15 @@ class Prepared:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def _load_and_describe(image: Any, max_side: int, max_features: int, line_flag: "bool | None | str"
+def _load_and_describe(image: Any, max_side: int, max_features: int, lines: bool, estimate_pp: bool | None
                        ) -> tuple[np.ndarray, int, int, Features, Any]:
     """(working grayscale, input width, input height, SIFT features, vanishing-point result or None)
-    of one image; line_flag: the `estimate_principal_point` of its vanishing points, "skip" for none."""
+    of one image; with `lines`, its vanishing points (`estimate_principal_point` = estimate_pp)."""
     from calib.vanishing import VanishingOptions, _calibrate_gray
 
     gray, width, height = working_gray(image, max_side)
-    lines = None if line_flag == "skip" else _calibrate_gray(gray, VanishingOptions(), line_flag)
-    return gray, width, height, extract_features(gray, max_features), lines
+    vr = _calibrate_gray(gray, VanishingOptions(), estimate_pp) if lines else None
+    return gray, width, height, extract_features(gray, max_features), vr
 
 
 def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intrinsics]) -> Prepared:
@@ -60,9 +60,9 @@ def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intri
     # vanishing points of every image that may take part (known intrinsics: centre kept); only the
     # connected ones are used below
     lines_wanted = opt.use_lines and opt.estimate_principal_point is not False
-    line_flag = {k: (False if k in known else None) if lines_wanted else "skip" for k in range(n)}
+    pp_flag = {k: (False if k in known else None) for k in range(n)}
     # decoding, downscaling, SIFT and line segments of each image: independent, so spread over the cores
-    loaded = run_forked([partial(_load_and_describe, img, opt.max_side, opt.max_features, line_flag[k])
+    loaded = run_forked([partial(_load_and_describe, img, opt.max_side, opt.max_features, lines_wanted, pp_flag[k])
                          for k, img in enumerate(images)])
     grays = [g for g, _, _, _, _ in loaded]
     sizes = [(W, H) for _, W, H, _, _ in loaded]
@@ -86,7 +86,7 @@ def prepare(images: Sequence[Any], opt: MultiViewOptions, known: dict[int, Intri
     candidates = [(i, j) for i in range(n) for j in range(i + 1, n) if i not in unconstrained and j not in unconstrained]
     line_results = {k: loaded[k][4] for k in range(n) if lines_wanted and k not in unconstrained}
     for k, vr in line_results.items():
-        remember_result(grays[k], VanishingOptions(), line_flag[k], vr)
+        remember_result(grays[k], VanishingOptions(), pp_flag[k], vr)
     done = run_forked([partial(verify_pair, i, j, feats[i], feats[j], opt.ratio, opt.f_threshold_px,
                                opt.min_pair_inliers, opt.seed, indices[i], indices[j]) for i, j in candidates])
     pairs: list[PairGeometry] = []
