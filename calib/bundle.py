@@ -222,22 +222,25 @@ def _sum_groups(A, values: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Layout:
-    """The observation structure of a problem, fixed during a solve and built once: the
-    observations of each point (CSR: pt_ptr, pt_obs) and the grouping matrix of the line
-    segments by camera."""
+    """The observation structure of a problem, fixed during a solve and built once: each
+    observation's camera and point (contiguous int64, as the kernels take them), the observations
+    of each point (CSR: pt_ptr, pt_obs) and the grouping matrix of the line segments by camera."""
 
+    obs_cam: np.ndarray
+    obs_pt: np.ndarray
     pt_ptr: np.ndarray
     pt_obs: np.ndarray
     seg_by_cam: object | None
 
     @classmethod
     def of(cls, p: BundleProblem) -> _Layout:
-        obs_pt = np.asarray(p.obs_pt, dtype=np.int64)
+        obs_cam = np.ascontiguousarray(p.obs_cam, dtype=np.int64)
+        obs_pt = np.ascontiguousarray(p.obs_pt, dtype=np.int64)
         pt_obs = np.argsort(obs_pt, kind="stable")
         pt_ptr = np.zeros(len(p.points) + 1, dtype=np.int64)
         np.cumsum(np.bincount(obs_pt, minlength=len(p.points)), out=pt_ptr[1:])
         seg_by_cam = _grouping(p.seg_cam, p.n_cams) if p.has_lines else None
-        return cls(pt_ptr, pt_obs, seg_by_cam)
+        return cls(obs_cam, obs_pt, pt_ptr, pt_obs, seg_by_cam)
 
 
 def _inv3(H: np.ndarray) -> np.ndarray:
@@ -319,11 +322,9 @@ class _Schur:
     def __init__(self, p: BundleProblem, Hcc: np.ndarray, Hcp_obs: np.ndarray, Hpp_inv: np.ndarray,
                  layout: _Layout | None = None):
         self.p, self.Hcp_obs, self.Hpp_inv = p, Hcp_obs, np.ascontiguousarray(Hpp_inv)
-        layout = layout or _Layout.of(p)
-        self.obs_cam = np.ascontiguousarray(p.obs_cam, dtype=np.int64)
-        self.obs_pt = np.ascontiguousarray(p.obs_pt, dtype=np.int64)
-        self.Y_obs, sub = _kernels().schur_products(Hcp_obs, self.Hpp_inv, self.obs_cam, self.obs_pt,
-                                                    layout.pt_ptr, layout.pt_obs, p.n_cams)
+        self.layout = lay = layout or _Layout.of(p)
+        self.Y_obs, sub = _kernels().schur_products(Hcp_obs, self.Hpp_inv, lay.obs_cam, lay.obs_pt, lay.pt_ptr,
+                                                    lay.pt_obs, p.n_cams)
         S = Hcc.copy()
         S[: sub.shape[0], : sub.shape[1]] -= sub
         self.S = S
@@ -332,14 +333,14 @@ class _Schur:
         """gc - Hcp Hpp^-1 gp."""
         N = self.p.n_cams
         out = gc.copy()
-        out[: N * CAM_DOF] -= _kernels().reduced_camera_gradient(self.Y_obs, gp, self.obs_cam, self.obs_pt,
-                                                                 N).reshape(-1)
+        out[: N * CAM_DOF] -= _kernels().reduced_camera_gradient(self.Y_obs, gp, self.layout.obs_cam,
+                                                                 self.layout.obs_pt, N).reshape(-1)
         return out
 
     def point_step(self, gp: np.ndarray, dcam: np.ndarray) -> np.ndarray:
         """dX_j = -Hpp_j^-1 (gp_j + Hpc_j dc)."""
-        return _kernels().point_steps(self.Hcp_obs, self.Hpp_inv, gp, np.ascontiguousarray(dcam), self.obs_cam,
-                                      self.obs_pt)
+        return _kernels().point_steps(self.Hcp_obs, self.Hpp_inv, gp, np.ascontiguousarray(dcam),
+                                      self.layout.obs_cam, self.layout.obs_pt)
 
 
 def _schur(p: BundleProblem, Hcc, Hcp_obs, Hpp_inv, layout: _Layout | None = None):
