@@ -162,9 +162,25 @@ class _Fit:
     n_extra: int  # intrinsic parameters freed
 
 
-def _fit(name, tracks, start: _Fit | RefineResult, features, intrinsics, variable, focal, pp, n_extra_params):
-    c2w, pts, _, intr = _run_ba(tracks, start.points, features, intrinsics, start.cam_to_world, variable, focal, pp,
-                                LOSS_SCALE_PX, 100)
+#: a freed focal length that leaves [start / FOCAL_RANGE, start x FOCAL_RANGE] has run off along an
+#: unconstrained direction (too few views or too little parallax): that model is not a fit
+FOCAL_RANGE = 10.0
+
+
+def _fit(name, tracks, start: _Fit | RefineResult, features, intrinsics, variable, focal, pp,
+         n_extra_params) -> _Fit | None:
+    """The adjustment with the cameras `variable` free (focal / principal point), from `start`;
+    None when it diverges (a focal length not positive, not finite or off by FOCAL_RANGE)."""
+    try:
+        c2w, pts, _, intr = _run_ba(tracks, start.points, features, intrinsics, start.cam_to_world, variable, focal,
+                                    pp, LOSS_SCALE_PX, 100)
+    except ValueError as exc:  # calib.camera.Intrinsics rejects a non-positive focal length
+        logger.info("model selection: %s diverged (%s)", name, exc)
+        return None
+    ratios = np.array([b.fx / a.fx for a, b in zip(intrinsics, intr)])
+    if not (np.isfinite(ratios).all() and (ratios > 1 / FOCAL_RANGE).all() and (ratios < FOCAL_RANGE).all()):
+        logger.info("model selection: %s diverged (focal ratios %s)", name, np.round(ratios, 3).tolist())
+        return None
     cost, oc, e2 = _robust_cost(_reprojection_errors(tracks, pts, features, intr, c2w))
     n_params = 3 * len(tracks) + 6 * _n_views(tracks) - 7 + n_extra_params
     return _Fit(name, intr, c2w, pts, cost, oc, e2, n_params, n_extra_params)
@@ -278,6 +294,8 @@ def select_intrinsics(
            and any(int(v) in tr[:, 0] for tr in tracks)]
     obs_view = np.concatenate([tr[:, 0] for tr in tracks]) if tracks else np.zeros(0, np.int64)
     m0 = _fit("cue fixed", tracks, fixed, features, list(intrinsics), guess, True, True, 3 * len(guess))
+    if m0 is None:
+        raise ValueError("the adjustment with the cue fixed diverged (the guessed views' focal lengths ran off)")
     tests: list[ModelTest] = []
     best, freed, freed_pp = m0, [], False
     if cue:
@@ -285,13 +303,16 @@ def select_intrinsics(
         df_all = sum(_focal_df(intrinsics[v]) for v in cue)
         m_all = _fit(f"focal free (views {cue})", tracks, m0, features, m0.intrinsics, guess + cue, True, False,
                      3 * len(guess) + df_all)
-        joint = _test(m0, m_all, cue, df_all, obs_view)
-        tests.append(joint)
+        joint = _test(m0, m_all, cue, df_all, obs_view) if m_all is not None else None
+        if joint is not None:
+            tests.append(joint)
         # forward selection, one view at a time (largest share of the joint drop first): freeing
         # all focal lengths together lets a common focal scale drift along the weakly constrained
         # focal/depth direction, so only views whose own test passes are freed; the others anchor
         # the scale. Bonferroni over the candidates keeps the per-scene level.
-        remaining = list(cue) if joint.accepted else [v for v in cue if v in suspects]
+        joint_accepted = joint is not None and joint.accepted
+        # a joint fit that diverged tests nothing: every view is then tried on its own
+        remaining = list(cue) if joint is None or joint_accepted else [v for v in cue if v in suspects]
         while remaining:
             level = 1.0 - (1.0 - TEST_LEVEL) / len(remaining)
             trials = []
@@ -299,17 +320,21 @@ def select_intrinsics(
                 df = _focal_df(intrinsics[v])
                 m1 = _fit(f"focal free (views {sorted(freed + [v])})", tracks, best, features, best.intrinsics,
                           guess + freed + [v], True, False, best.n_extra + df)
+                if m1 is None:
+                    continue
                 t = _test(best, m1, [v], df, obs_view, level)
                 _account_for_cue_sigma(t, m1.intrinsics[v].fx / intrinsics[v].fx - 1.0,
                                        float((cue_sigma or {}).get(v, 0.0)))
                 trials.append((t, m1, v))
+            if not trials:
+                break
             t, m1, v = max(trials, key=lambda x: x[0].statistic - x[0].threshold)
             tests.append(t)
             if not t.accepted:
                 break
             best, freed = m1, sorted(freed + [v])
             remaining.remove(v)
-        if unanchored and joint.accepted and not freed:
+        if unanchored and joint_accepted and not freed:
             # every cue is a guess: nothing anchors the focal scale, so the jointly freed model,
             # which the tracks prefer, is kept (the self-calibrating setting, chosen by the data)
             best, freed = m_all, list(cue)
@@ -321,10 +346,11 @@ def select_intrinsics(
         extra = best.n_extra + 2 * len(pp_views)
         m2 = _fit(f"focal + principal point free (views {pp_views})", tracks, best, features, best.intrinsics,
                   guess + pp_views, True, True, extra)
-        t = _test(best, m2, pp_views, 2 * len(pp_views), obs_view)
-        tests.append(t)
-        if t.accepted:
-            best, freed, freed_pp = m2, pp_views, True
+        if m2 is not None:
+            t = _test(best, m2, pp_views, 2 * len(pp_views), obs_view)
+            tests.append(t)
+            if t.accepted:
+                best, freed, freed_pp = m2, pp_views, True
     # an off-centre principal point is a claim of the cue the tracks must support: the alternative
     # with those principal points at the image centre (focal free, the self-calibrating peer's
     # camera) is compared by the residuals; the cue's principal points count as 2 fitted
@@ -338,11 +364,12 @@ def select_intrinsics(
             start[v] = Intrinsics(c.fx, c.fy, (c.width - 1) / 2.0, (c.height - 1) / 2.0, c.width, c.height)
         mc = _fit(f"principal points centred, focal free (views {off})", tracks, best, features, start,
                   guess + freed + off, True, False, best.n_extra + sum(_focal_df(intrinsics[v]) for v in off))
-        t = _test(mc, best, off, 2 * len(off), obs_view)  # the cue (larger) against the centred model
-        t.smaller, t.larger = mc.name, best.name
-        tests.append(t)
-        if not t.accepted:  # the cue's principal points do not earn their place
-            best, centred = mc, off
+        if mc is not None:
+            t = _test(mc, best, off, 2 * len(off), obs_view)  # the cue (larger) against the centred model
+            t.smaller, t.larger = mc.name, best.name
+            tests.append(t)
+            if not t.accepted:  # the cue's principal points do not earn their place
+                best, centred = mc, off
     decisions: dict[int, str] = {}
     per_view: dict[int, dict[str, Any]] = {}
     for v in sorted(int(k) for k in views):

@@ -703,9 +703,14 @@ def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[In
     unanchored = all(views[k].source.split("+")[0] == "prior" for k in recon_idx)
     from recon.refine import build_tracks
 
-    sel = select_intrinsics(res, feat_cams, pm.features, recon_idx, guessed, suspects, sigmas, unanchored,
-                            all_tracks=build_tracks(len(pm.features), pm.geometries, recon_idx),
-                            exact=[k for k in recon_idx if views[k].source.split("+")[0].startswith(("given", "file"))])
+    try:
+        sel = select_intrinsics(res, feat_cams, pm.features, recon_idx, guessed, suspects, sigmas, unanchored,
+                                all_tracks=build_tracks(len(pm.features), pm.geometries, recon_idx),
+                                exact=[k for k in recon_idx if views[k].source.split("+")[0].startswith(("given", "file"))])
+    except ValueError as exc:
+        logger.warning("model selection of the intrinsics skipped: %s", exc)
+        res.selection = {"skipped": str(exc)}
+        return res, []
     report = sel.to_json()
     names = {str(k): views[k].name for k in recon_idx}
     report["decisions"] = {names[k]: v for k, v in report["decisions"].items()}

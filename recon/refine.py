@@ -479,10 +479,12 @@ class IncrementalInit:
     reasons: dict[int, str] = field(default_factory=dict)
     seed_pair: tuple[int, int] | None = None
     intrinsics: list[Intrinsics] | None = None  # with guessed views' intrinsics refined
+    placements: dict[int, str] = field(default_factory=dict)  # views placed by a pair's relative pose: how
 
     def to_json(self) -> dict[str, Any]:
         return {"registered": self.registered, "seed_pair": self.seed_pair,
-                "unregistered": {str(k): v for k, v in self.reasons.items()}}
+                "unregistered": {str(k): v for k, v in self.reasons.items()},
+                "placed_by_pair": {str(k): v for k, v in self.placements.items()}}
 
 
 def _restrict(tracks: Sequence[np.ndarray], allowed: set[int]) -> list[np.ndarray]:
@@ -513,7 +515,6 @@ def incremental_init(
     only a prior) are avoided for the initial pair and get their intrinsics refined by the local
     bundle adjustment (`local_ba`) that follows each registration; `.intrinsics` returns them.
     `refine_focal` frees every view's focal length in those adjustments (no intrinsic cue)."""
-    import cv2
 
     n = len(intrinsics)
     allowed = set(range(n) if views is None else views)
@@ -535,6 +536,7 @@ def incremental_init(
     c2w[b] = g.cam2_to_cam1
     reg = {a, b}
     reasons: dict[int, str] = {}
+    placements: dict[int, str] = {}
     while True:
         sub = _restrict(tracks, reg)
         kept, pts = triangulate_tracks(sub, features, intrinsics, [T if T is not None else np.eye(4) for T in c2w],
@@ -558,36 +560,28 @@ def incremental_init(
                 if int(v) not in reg and int(v) in allowed:
                     lookup.setdefault(int(v), []).append((int(kp), X))
         candidates = sorted(lookup.items(), key=lambda kv: -len(kv[1]))
-        if not candidates:
-            for v in allowed - reg:
-                reasons.setdefault(v, "shares no triangulated track with the registered views")
-            break
-        v, corr = candidates[0]
-        if len(corr) < max(6, min_pnp_inliers):
-            for u, c in candidates:
-                reasons[u] = f"only {len(c)} 2D-3D correspondences"
-            break
-        obj = np.array([X for _, X in corr], dtype=np.float64)
-        img = features[v].keypoints[[kp for kp, _ in corr]].astype(np.float64)
-        K = intrinsics[v].K
-        try:
-            found, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=2000,
-                                                        reprojectionError=pnp_error_px, confidence=0.9999,
-                                                        flags=cv2.SOLVEPNP_SQPNP)
-        except cv2.error as exc:
-            found, inl = False, None
-            logger.debug("PnP failed for view %d: %s", v, exc)
-        if not found or inl is None or len(inl) < min_pnp_inliers:
-            reasons[v] = f"PnP found {0 if inl is None else len(inl)} inliers (< {min_pnp_inliers})"
-            for u, _ in candidates[1:]:
-                reasons.setdefault(u, "not reached before registration stopped")
-            break
-        idx = inl.reshape(-1)
-        rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], K, None, rvec, tvec)
-        R, _ = cv2.Rodrigues(rvec)
-        T = np.eye(4)
-        T[:3, :3] = R.T
-        T[:3, 3] = (-R.T @ tvec).reshape(3)
+        if not candidates or len(candidates[0][1]) < max(6, min_pnp_inliers):
+            # A chain of pairs without common tracks (wide baselines: a-b and b-c verified, a-c
+            # not): place the best-linked view by its pair's relative pose instead of PnP.
+            placed = _place_by_pair(allowed - reg, reg, c2w, geometries, features, intrinsics, kept, pts,
+                                    min_pnp_inliers)
+            if placed is None:
+                for v in allowed - reg:
+                    n_corr = len(lookup.get(v, ()))
+                    reasons[v] = (f"only {n_corr} 2D-3D correspondences" if n_corr
+                                  else "shares no triangulated track with the registered views")
+                break
+            v, T, how = placed
+            logger.info("view %d registered by %s", v, how)
+            placements[v] = how
+        else:
+            v, corr = candidates[0]
+            T, why = _pnp_c2w(corr, features[v], intrinsics[v], pnp_error_px, min_pnp_inliers)
+            if T is None:
+                reasons[v] = why
+                for u, _ in candidates[1:]:
+                    reasons.setdefault(u, "not reached before registration stopped")
+                break
         c2w[v] = T
         reg.add(v)
         reasons.pop(v, None)
@@ -602,9 +596,113 @@ def incremental_init(
                     intrinsics = list(res.intrinsics)
         if reg == allowed:
             break
-    out = IncrementalInit(c2w, sorted(reg), {k: r for k, r in reasons.items() if k not in reg}, (a, b))
+    out = IncrementalInit(c2w, sorted(reg), {k: r for k, r in reasons.items() if k not in reg}, (a, b),
+                          placements=placements)
     out.intrinsics = intrinsics
     return out
+
+
+def _pnp_c2w(corr: Sequence[tuple[int, np.ndarray]], feats: Features, cam: Intrinsics, error_px: float,
+             min_inliers: int) -> tuple[np.ndarray | None, str]:
+    """Camera-to-world pose from (keypoint index, world point) correspondences: SQPnP in RANSAC,
+    then LM on the inliers -> (pose, "") or (None, why)."""
+    import cv2
+
+    obj = np.array([X for _, X in corr], dtype=np.float64)
+    img = feats.keypoints[[kp for kp, _ in corr]].astype(np.float64)
+    try:
+        found, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, cam.K, None, iterationsCount=2000,
+                                                    reprojectionError=error_px, confidence=0.9999,
+                                                    flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error as exc:
+        found, inl = False, None
+        logger.debug("PnP failed: %s", exc)
+    if not found or inl is None or len(inl) < min_inliers:
+        return None, f"PnP found {0 if inl is None else len(inl)} inliers (< {min_inliers})"
+    idx = inl.reshape(-1)
+    rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], cam.K, None, rvec, tvec)
+    R, _ = cv2.Rodrigues(rvec)
+    T = np.eye(4)
+    T[:3, :3] = R.T
+    T[:3, 3] = (-R.T @ tvec).reshape(3)
+    return T, ""
+
+
+#: neighbourhood (fraction of the image's long side) in which a pair's point borrows the depth
+#: of the model's points seen in the same view, to scale a pair placed by its relative pose
+PAIR_SCALE_RADIUS = 0.05
+
+
+def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries, features, intrinsics,
+                   kept: Sequence[np.ndarray], pts: np.ndarray, min_inliers: int
+                   ) -> tuple[int, np.ndarray, str] | None:
+    """Camera-to-world pose of the unregistered view with the strongest verified pair to a
+    registered view r, from that pair's relative pose (rotation and baseline direction are exact
+    up to the pair's noise). The baseline's length is not observed when no track links the pair
+    to the model; it is taken from depth: the pair's points, triangulated at unit baseline, are
+    compared in view r with the depths of the model's points within PAIR_SCALE_RADIUS of them in
+    the image (depth is locally smooth), median ratio; with no such neighbours, the ratio of the
+    median depths in view r (a cruder guess, said so in the returned description). None when no
+    unregistered view has a verified pair of `min_inliers` inliers with a registered one."""
+    from scipy.spatial import cKDTree
+
+    best = None
+    for (i, j), g in geometries.items():
+        if not g.ok or g.num_inliers < min_inliers:
+            continue
+        if i in reg and j in unregistered:
+            r, v = i, j
+        elif j in reg and i in unregistered:
+            r, v = j, i
+        else:
+            continue
+        if best is None or g.num_inliers > best[2].num_inliers:
+            best = (r, v, g, (i, j))
+    if best is None:
+        return None
+    r, v, g, (i, j) = best
+    # pose of v in r's frame at unit baseline (TwoViewGeometry: X_j = R X_i + t)
+    T_rel = g.cam2_to_cam1 if i == r else np.vstack([np.column_stack([g.R, g.t]), [0, 0, 0, 1]])
+    kp_r = features[r].keypoints[g.matches[:, 0 if i == r else 1]].astype(np.float64)
+    kp_v = features[v].keypoints[g.matches[:, 1 if i == r else 0]].astype(np.float64)
+
+    def normalised(kp: np.ndarray, cam: Intrinsics) -> np.ndarray:
+        return np.column_stack([(kp[:, 0] - cam.cx) / cam.fx, (kp[:, 1] - cam.cy) / cam.fy])
+
+    P = np.stack([np.eye(4)[:3], np.linalg.inv(T_rel)[:3]])
+    xn = np.stack([normalised(kp_r, intrinsics[r]), normalised(kp_v, intrinsics[v])], axis=1)
+    Xh = triangulate_linear(xn, np.broadcast_to(P, (len(xn), 2, 3, 4)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_pair = Xh[:, 2] / Xh[:, 3]
+    ok = np.isfinite(z_pair) & (z_pair > 0)
+    # the model's points seen in view r: pixel and depth in r's camera frame
+    w2c = np.linalg.inv(c2w[r])
+    pix, z_model = [], []
+    for tr, X in zip(kept, pts):
+        hit = tr[tr[:, 0] == r]
+        if len(hit):
+            pix.append(features[r].keypoints[int(hit[0, 1])])
+            z_model.append(float(w2c[2, :3] @ X + w2c[2, 3]))
+    z_model = np.asarray(z_model)
+    good = z_model > 0
+    if ok.sum() < 3 or good.sum() < 3:
+        return None
+    pix = np.asarray(pix, dtype=np.float64)[good]
+    z_model = z_model[good]
+    radius = PAIR_SCALE_RADIUS * max(intrinsics[r].width, intrinsics[r].height)
+    near = cKDTree(pix).query_ball_point(kp_r[ok], radius)
+    ratios = [np.median(z_model[nb]) / z for nb, z in zip(near, z_pair[ok]) if nb]
+    if len(ratios) >= 3:
+        s = float(np.median(ratios))
+        how = (f"the relative pose of pair ({i}, {j}) ({g.num_inliers} inliers; no common track: baseline from "
+               f"the depths of {len(ratios)} nearby model points)")
+    else:
+        s = float(np.median(z_model) / np.median(z_pair[ok]))
+        how = (f"the relative pose of pair ({i}, {j}) ({g.num_inliers} inliers; no common track and no nearby "
+               f"model points: baseline from the median depths, a guess)")
+    T = T_rel.copy()
+    T[:3, 3] *= s
+    return v, np.asarray(c2w[r]) @ T, how
 
 
 def depth_from_pairs(

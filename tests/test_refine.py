@@ -144,3 +144,59 @@ def test_depth_from_pairs_with_known_poses():
     depth, conf, mask = depth_from_pairs([p], {0: Ti, 1: Tj}, {0: cam, 1: cam})
     assert np.allclose(depth[0], 4.0, atol=1e-5) and np.allclose(depth[1], 4.0, atol=1e-5)
     assert mask[0].all() and conf[1].max() == 5
+
+
+def _chain_scene(overlap: bool, seed: int = 0):
+    """Three views of a slanted plane; pair (0, 1) and pair (1, 2) match DISJOINT point sets (no
+    track links view 2 to the model), interleaved in view 1 when `overlap`, else on the plane's two ends."""
+    rng = np.random.default_rng(seed)
+    n = 600
+    x = rng.uniform(-2, 2, n)
+    y = rng.uniform(-1.5, 1.5, n)
+    X = np.column_stack([x, y, 5.5 + 0.3 * x])
+    cams, poses, feats = [], [], []
+    for k in range(3):
+        cam = Intrinsics(300.0 + 20 * k, 300.0 + 20 * k, 159.5, 119.5, 320, 240)
+        T = look_at([-1.2 + 1.2 * k, 0.05 * k, 0.0], [0, 0, 5.5])
+        uv = cam.project((X - T[:3, 3]) @ T[:3, :3]) + rng.normal(0, 0.2, (n, 2))
+        cams.append(cam)
+        poses.append(T)
+        feats.append(Features(uv, np.zeros((n, 128), np.float32), np.ones(n, np.float32), (320, 240)))
+    first = rng.random(n) < 0.5 if overlap else x < -0.8
+    second = ~first if overlap else x > 0.8  # apart: a 1.6 m gap, ~90 px in view 1
+    idx = np.arange(n)
+    geos = {}
+    for (a, b), sel in (((0, 1), first), ((1, 2), second)):
+        T = np.linalg.inv(poses[b]) @ poses[a]
+        m = np.stack([idx[sel], idx[sel]], 1)
+        geos[(a, b)] = TwoViewGeometry(True, R=T[:3, :3], t=T[:3, 3] / np.linalg.norm(T[:3, 3]), matches=m,
+                                       num_matches=len(m), num_inliers=len(m), median_tri_angle_deg=12.0)
+    return cams, poses, feats, geos
+
+
+def test_incremental_init_places_a_chained_view_by_its_pair():
+    """No track links the third view to the seed pair's model: it is placed by the relative pose of
+    its pair with view 1, the baseline scaled by the depths of the model's points next to the
+    pair's points in view 1."""
+    from recon.refine import incremental_init
+
+    cams, poses, feats, geos = _chain_scene(overlap=True)
+    inc = incremental_init(cams, feats, geos, local_ba=False)
+    assert inc.registered == [0, 1, 2]
+    (placed,) = {0, 2} - set(inc.seed_pair)  # the seed pair is either chain link
+    assert "nearby model points" in inc.placements[placed] and "guess" not in inc.placements[placed]
+    err = pose_error_report([inc.cam_to_world[k] for k in range(3)], poses)
+    assert err.max_rel_rot_deg < 0.3
+    assert err.max_centre_err_pct < 2.0  # the borrowed depths differ by the plane's slope within 16 px
+
+
+def test_incremental_init_says_when_a_chained_baseline_is_a_guess():
+    from recon.refine import incremental_init
+
+    cams, poses, feats, geos = _chain_scene(overlap=False)
+    inc = incremental_init(cams, feats, geos, local_ba=False)
+    assert inc.registered == [0, 1, 2]
+    (placed,) = {0, 2} - set(inc.seed_pair)
+    assert "median depths, a guess" in inc.placements[placed]
+    assert "placed_by_pair" in inc.to_json()
+    assert pose_error_report([inc.cam_to_world[k] for k in range(3)], poses).max_rel_rot_deg < 0.3
