@@ -91,6 +91,7 @@ def ours_options(row: str, work: Path, max_side: int, quiet: bool, graph: str = 
         opts.intrinsics_file = work / "gt_intrinsics.json"
     elif row == "ours-calib-fixed":  # the same cue as ours-calib (reused when that row ran first), held fixed
         opts.select_intrinsics = False
+        opts.self_calibration = False
         if (work / CUE_FILE).exists():
             opts.intrinsics_file = work / CUE_FILE
     elif row == "ours-nocue":

@@ -87,6 +87,7 @@ def run_ours(scene_dir: Path, work: Path, row: str, max_side: int, quiet: bool, 
     sel = (result.refine.selection if result.refine is not None else None) or {}
     return est, {"intrinsics": intr, "sources": sources, "skipped": result.skipped, "timings": result.timings,
                  "cue": cue, "selection_decisions": sel.get("decisions"),
+                 "self_calibration": result.info.get("self_calibration"),
                  "selection_tests": [{k: t[k] for k in ("larger", "views", "df", "statistic", "chi2_threshold",
                                                         "accepted")} for t in sel.get("tests", [])],
                  "before_refinement": dict(zip(result.names, result.info.get("aligned_cam_to_world", [])))}

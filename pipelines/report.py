@@ -140,6 +140,7 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
             if isinstance(align_info, dict) else None,
         },
         "refinement": result.refine.to_json() if result.refine is not None else {"ok": False, "message": "not run"},
+        "self_calibration": result.info.get("self_calibration"),
         "num_points": int(num_points),
         "mesh": mesh or {},
         "timings": {**result.timings, **(extra_timings or {})},
@@ -243,6 +244,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
               + (f"{rf['num_points']} tracks, {rf['num_observations']} observations, mean reprojection error "
                  f"{_fmt(rf['initial_mean_reprojection_error_px'])} -> {_fmt(rf['final_mean_reprojection_error_px'])} px"
                  if rf.get("ok") else f"not applied ({rf.get('message', '')})"),
+              *_intrinsics_lines(rep),
               f"- points in points.ply: {rep['num_points']}",
               f"- mesh: {rep['mesh'].get('method', '-')}"
               + ("" if rep["mesh"].get("written", rep["mesh"].get("method") == "none")
@@ -251,6 +253,21 @@ def report_markdown(rep: dict[str, Any]) -> str:
     lines += [f"| {k} | {v:.2f} |" for k, v in rep["timings"].items() if isinstance(v, (int, float))]
     lines.append("")
     return "\n".join(lines)
+
+
+def _intrinsics_lines(rep: dict[str, Any]) -> list[str]:
+    """What became of each view's intrinsic cue (kept / refined / replaced) and the comparison with
+    the self-calibrated reconstruction, as report lines."""
+    lines = []
+    sel = (rep.get("refinement") or {}).get("intrinsics_selection") or {}
+    if sel.get("decisions"):
+        lines.append("- intrinsics: " + ", ".join(f"{n} {d}" for n, d in sel["decisions"].items()))
+    sc = rep.get("self_calibration")
+    if sc:
+        lines.append(f"- self-calibrated alternative: {sc['decision']} ({sc['reason']}"
+                     + (f"; statistic {sc['statistic']:.1f} vs chi2({sc['df']}) {sc['chi2_threshold']:.1f}"
+                        if sc.get("df") else "") + ")")
+    return lines
 
 
 def _view_axes(C: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -101,6 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optimize-focal", action="store_true",
                    help="let alignment and refinement change the focal lengths (no fixed intrinsic cue)")
     p.add_argument("--no-refine", action="store_true", help="skip the bundle-adjustment refinement")
+    p.add_argument("--no-self-calibration", action="store_true",
+                   help="do not compare the reconstruction with a self-calibrated one (pycolmap incremental SfM, "
+                        "per-image focal lengths) that replaces the intrinsic cue when it explains the verified "
+                        "tracks clearly better")
     p.add_argument("--align-iters", type=int, default=None,
                    help="Levenberg-Marquardt iterations of the global alignment (default 10 when the "
                         "refinement runs, since it only initialises it; 60 with --no-refine)")
@@ -127,6 +131,7 @@ def options_from_args(args: argparse.Namespace) -> ReconOptions:
         torch_threads=args.threads or None, progress=not args.quiet, seed=args.seed,
         dust3r_weights=args.dust3r_weights, dmcalib_weights=args.dmcalib_weights, dmcalib_base=args.dmcalib_base,
         depth_source=args.depth_source, depth_domain=args.depth_domain, dtype=args.dtype,
+        self_calibration=not args.no_self_calibration,
     )
 
 

@@ -147,6 +147,7 @@ def run_pycolmap_sfm(
     max_num_features: int = 8192,
     num_threads: int = -1,
     seed: int = 0,
+    mapping_threads: int | None = None,
 ) -> PycolmapResult:
     """pycolmap feature extraction + exhaustive matching + incremental mapping on the given images.
 
@@ -154,6 +155,8 @@ def run_pycolmap_sfm(
     known_intrinsics: per image an Intrinsics (at the image's full resolution) or None; given ones
     are written as PINHOLE cameras with a prior focal length and held FIXED during mapping
     (focal, principal point and extra parameters are not refined), so pycolmap uses them exactly.
+    num_threads: extraction and matching (-1: all cores); mapping_threads: the incremental
+    mapping, default the same (1 makes the mapping deterministic).
     Images whose names collide are linked into a temporary folder under unique names.
     """
     import pycolmap
@@ -202,7 +205,7 @@ def run_pycolmap_sfm(
         matching.num_threads = int(num_threads)
         pycolmap.match_exhaustive(db_path, matching_options=matching, device=pycolmap.Device.cpu)
         opts = pycolmap.IncrementalPipelineOptions()
-        opts.num_threads = int(num_threads)
+        opts.num_threads = int(num_threads if mapping_threads is None else mapping_threads)
         opts.random_seed = int(seed)
         if fixed:
             opts.ba_refine_focal_length = False

@@ -8,7 +8,9 @@
 The stages are plain functions in data-flow order, each with typed inputs and outputs:
 `load_views` -> `resolve_intrinsics` -> `working_views` -> `pair_graph` -> `pairwise_pointmaps`
 -> `largest_connected_group` -> `global_alignment` (fallback stage: `incremental_registration`)
--> `refinement` -> `assemble`. Views keep one key, their name, through every stage; the
+-> `refinement` (model selection of the intrinsics, then the comparison with a self-calibrated
+reconstruction, `recon.self_calibration`; when that one explains the tracks clearly better, the
+reconstruction is rebuilt with its intrinsics) -> `assemble`. Views keep one key, their name, through every stage; the
 integer view indices the lower-level recon functions take are positions in the one list of
 usable views (`Reconstruction.views`), never re-mapped by another stage.
 Outputs (files) are written by `recon.export.write_reconstruction`; the command
@@ -75,6 +77,7 @@ class ReconOptions:
     depth_domain: str = "outdoor"  # DM-Calib depth range: indoor (50 m), outdoor (150 m), object (10 m)
     dtype: str = "float32"  # learned modules on CUDA: float16 / bfloat16
     select_intrinsics: bool = True  # free a cue the tracks reject (recon.model_selection); False = hold it
+    self_calibration: bool = True  # compare with a self-calibrated reconstruction (recon.self_calibration)
 
     def to_json(self) -> dict[str, Any]:
         """Every option; the learned modules' ones only where they are set."""
@@ -635,6 +638,7 @@ class Refinement:
     cam_to_world: dict[int, np.ndarray]
     feature_intrinsics: list[Intrinsics]
     changed: set[int]
+    self_calibration: Any = None  # recon.self_calibration.SelfCalibrationCheck, when it ran
 
 
 def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], opts: ReconOptions,
@@ -674,6 +678,9 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
         res, refined = _select_intrinsics_stage(views, pm, res, feat_cams, recon_idx, guessed, timings)
     for k in recon_idx:
         final[k] = res.cam_to_world[k]
+    check = None
+    if opts.self_calibration and opts.select_intrinsics and not opts.optimize_focal:
+        check = _self_calibration_stage(views, work, pm, res, feat_cams, recon_idx, guessed, opts, timings)
     if res.intrinsics is not None or refined:
         for k in sorted(set(recon_idx if opts.optimize_focal else guessed) | set(refined)):
             if res.intrinsics is not None and k not in refined:
@@ -685,7 +692,25 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
                                      [pm.features[k] for k in recon_idx], [feat_cams[k] for k in recon_idx])
     for n, s in enumerate(scales):
         scene.depth[n] = (scene.depth[n] * s).astype(np.float32)
-    return Refinement(res, final, feat_cams, changed)
+    return Refinement(res, final, feat_cams, changed, check)
+
+
+def _self_calibration_stage(views: list[InputView], work, pm, res, feat_cams: list[Intrinsics], recon_idx: list[int],
+                            guessed: list[int], opts: ReconOptions, timings: dict[str, float]):
+    """recon.self_calibration on the cue model left by the model selection (guessed views with their
+    refined values); the views whose intrinsics were given are held in both models."""
+    from recon.self_calibration import compare_with_self_calibration
+
+    t0 = time.perf_counter()
+    cams = list(feat_cams)
+    if res.intrinsics is not None:
+        for k in guessed:
+            cams[k] = res.intrinsics[k]
+    tested = [k for k in recon_idx if not views[k].source.split("+")[0].startswith(("given", "file"))]
+    check = compare_with_self_calibration(pm.features, pm.raw_matches, recon_idx, cams, res.cam_to_world,
+                                          [w.image for w in work], tested, seed=opts.seed)
+    timings["self_calibration_s"] = time.perf_counter() - t0
+    return check
 
 
 def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[Intrinsics], recon_idx: list[int],
@@ -787,6 +812,8 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     scene = _in_view_order(scene, [views[k].name for k in recon_idx])
     aligned = list(scene.cam_to_world)
     ref = refinement(views, work, pm, scene, recon_idx, opts, timings)
+    if ref.self_calibration is not None and ref.self_calibration.replaced:
+        return _rebuilt_with_self_calibration(views, recon_idx, ref, opts, skipped, timings)
     scene_out = Scene(view_names=scene.view_names, cam_to_world=[ref.cam_to_world[k] for k in recon_idx],
                       intrinsics=scene.intrinsics, depth=scene.depth, conf=scene.conf, masks=scene.masks,
                       metric=scene.metric, skipped=dict(skipped), loss=scene.loss, info=scene.info)
@@ -800,9 +827,45 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
             views[k].source = f"{views[k].source}+{'optimized' if opts.optimize_focal else 'refined'}"
     align_images = [cv2.resize(views[k].rgb, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
                     for k, cam in zip(recon_idx, scene_out.intrinsics)]
+    info = {"aligned_cam_to_world": aligned, "cue_intrinsics": cue}
+    if ref.self_calibration is not None:
+        info["self_calibration"] = ref.self_calibration.to_json({k: views[k].name for k in recon_idx})
     return Reconstruction(views, recon_idx, list(scene_out.cam_to_world), scene_out, pm, ref.result, skipped,
-                          list(pairs), timings, align_images,
-                          info={"aligned_cam_to_world": aligned, "cue_intrinsics": cue})
+                          list(pairs), timings, align_images, info=info)
+
+
+def _rebuilt_with_self_calibration(views: list[InputView], recon_idx: list[int], ref: Refinement, opts: ReconOptions,
+                                   skipped: dict[str, str], timings: dict[str, float]) -> Reconstruction:
+    """The reconstruction again, from the pairs on, with the self-calibrated intrinsics in place of
+    the cue of the views both reconstructions registered (the pairs' verification and dense stereo
+    used the cue); the other views keep theirs, held. The report keeps the cue,
+    the first pass's model selection and the comparison that replaced it."""
+    from dataclasses import replace
+
+    check = ref.self_calibration
+    names = {k: views[k].name for k in recon_idx}
+    cue = {views[k].name: {"intrinsics": views[k].intrinsics.to_dict(), "source": views[k].source,
+                           "confidence": views[k].confidence} for k in recon_idx}
+    first_selection = (ref.result.selection if ref.result is not None else None) or {}
+    logger.warning("the self-calibrated reconstruction explains the tracks clearly better than the intrinsic cue "
+                   "(statistic %.1f > %.1f): reconstructing again with its intrinsics", check.statistic,
+                   check.threshold)
+    for k, cam in check.intrinsics.items():
+        h, w = views[k].rgb.shape[:2]
+        views[k].intrinsics = cam.resized_to(w, h)
+        views[k].source = "self-calibration"
+    again = reconstruct_views(views, replace(opts, self_calibration=False, select_intrinsics=False), dict(skipped))
+    report = dict(first_selection)
+    report["decisions"] = {**(first_selection.get("decisions") or {}),
+                           **{views[k].name: "replaced (self-calibration)" for k in check.intrinsics}}
+    report["self_calibration"] = check.to_json(names)
+    report["first_pass_decisions"] = first_selection.get("decisions")
+    if again.refine is not None:
+        again.refine.selection = report
+    again.info["cue_intrinsics"] = cue
+    again.info["self_calibration"] = check.to_json(names)
+    again.timings = {**{f"first_pass_{k}": v for k, v in timings.items()}, **again.timings}
+    return again
 
 
 def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,

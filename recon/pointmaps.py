@@ -142,6 +142,9 @@ class PointmapSet:
     timings: dict[str, float] = field(default_factory=dict)
     sparse_only: list[tuple[int, int]] = field(default_factory=list)
     info: dict[str, Any] = field(default_factory=dict)  # generator details, e.g. the dust3r checkpoint
+    # the ratio-test matches of every matched pair before any geometric verification (keypoint
+    # index pairs); recon.self_calibration verifies them without intrinsics
+    raw_matches: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -462,7 +465,7 @@ def compute_features(views: Sequence[ViewInput], opts: StereoOptions, progress: 
 @dataclass
 class SparseFrontEnd:
     """Features per view, the unordered pairs (a, b), a < b in first-seen order, their verified
-    two-view geometries and (optionally) the raw ratio-test matches."""
+    two-view geometries and the raw ratio-test matches (before any geometric verification)."""
 
     features: list[Features]
     unordered: list[tuple[int, int]]
@@ -474,7 +477,6 @@ class SparseFrontEnd:
 def sparse_front_end(
     views: Sequence[ViewInput], pairs: Sequence[tuple[int, int]], opts: StereoOptions,
     features: list[Features] | None = None, progress: bool = False, min_tri_angle_deg: float | None = None,
-    keep_raw_matches: bool = False,
 ) -> SparseFrontEnd:
     """Phase 1 of every generator: features (unless given), matching and calibrated two-view
     geometry for each unordered pair of `pairs` (working-resolution pixels). The geometries feed
@@ -499,8 +501,7 @@ def sparse_front_end(
             feats[a], feats[b], views[a].intrinsics, views[b].intrinsics, m,
             max_error_px=opts.ransac_max_error_px, min_inliers=opts.min_inliers, min_tri_angle_deg=tri,
         )
-        if keep_raw_matches:
-            raw_matches[(a, b)] = m
+        raw_matches[(a, b)] = m
     timings["matching_geometry_s"] = time.perf_counter() - t0
     return SparseFrontEnd(list(feats), unordered, geometries, raw_matches, timings)
 
@@ -535,8 +536,7 @@ def compute_pointmaps(
             raise ValueError(f"the depth generator needs a depth map for every view; missing: {', '.join(missing)}")
     opts = options or StereoOptions()
     front = sparse_front_end(views, pairs, opts, features, progress,
-                             min_tri_angle_deg=opts.min_tri_angle_deg if method == "stereo" else 0.0,
-                             keep_raw_matches=method == "depth")
+                             min_tri_angle_deg=opts.min_tri_angle_deg if method == "stereo" else 0.0)
     feats, unordered, geometries, raw_matches = front.features, front.unordered, front.geometries, front.raw_matches
     timings: dict[str, float] = dict(front.timings)
     dropped: dict[str, str] = {}
@@ -577,7 +577,8 @@ def compute_pointmaps(
             continue
         pred = results[key]
         out.append(pred if (pred.i, pred.j) == (i, j) else pred.swapped())
-    return PointmapSet(out, dropped, list(feats), geometries, method, timings, sparse_only)
+    return PointmapSet(out, dropped, list(feats), geometries, method, timings, sparse_only,
+                       raw_matches=raw_matches)
 
 
 def select_dense_pairs(n_views: int, geometries: dict[tuple[int, int], TwoViewGeometry], k: int

@@ -246,4 +246,5 @@ def dust3r_pointmaps(
             "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in model.config.items()}}
     logger.info("dust3r: %d ordered pairs through %s in %.1f s (%s, %s)", len(ordered), Path(checkpoint).name,
                 timings["network_s"], device, dtype)
-    return PointmapSet(out, dropped, front.features, front.geometries, "dust3r", timings, sparse_only, info)
+    return PointmapSet(out, dropped, front.features, front.geometries, "dust3r", timings, sparse_only, info,
+                       raw_matches=front.raw_matches)

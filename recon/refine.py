@@ -563,8 +563,10 @@ def incremental_init(
         if not candidates or len(candidates[0][1]) < max(6, min_pnp_inliers):
             # A chain of pairs without common tracks (wide baselines: a-b and b-c verified, a-c
             # not): place the best-linked view by its pair's relative pose instead of PnP.
-            placed = _place_by_pair(allowed - reg, reg, c2w, geometries, features, intrinsics, kept, pts,
-                                    min_pnp_inliers)
+            # (not for guessed intrinsics: the pair's essential matrix used the guess, so its
+            # rotation is as wrong as the guess, and nothing else constrains that view)
+            placed = _place_by_pair(allowed - reg - guess, reg - guess, c2w, geometries, features, intrinsics,
+                                    kept, pts, min_pnp_inliers)
             if placed is None:
                 for v in allowed - reg:
                     n_corr = len(lookup.get(v, ()))

@@ -200,3 +200,14 @@ def test_incremental_init_says_when_a_chained_baseline_is_a_guess():
     assert "median depths, a guess" in inc.placements[placed]
     assert "placed_by_pair" in inc.to_json()
     assert pose_error_report([inc.cam_to_world[k] for k in range(3)], poses).max_rel_rot_deg < 0.3
+
+
+def test_incremental_init_does_not_chain_a_view_whose_intrinsics_are_guessed():
+    """A guessed focal length makes the pair's relative rotation as wrong as the guess, and with no
+    common track nothing else would constrain that view: it stays unregistered, with the reason."""
+    from recon.refine import incremental_init
+
+    cams, poses, feats, geos = _chain_scene(overlap=True)
+    inc = incremental_init(cams, feats, geos, local_ba=False, guessed=[2])
+    assert inc.seed_pair == (0, 1) and inc.registered == [0, 1]
+    assert "shares no triangulated track" in inc.reasons[2] and not inc.placements
