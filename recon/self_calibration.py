@@ -12,7 +12,8 @@ the self-calibrating peer of the benchmarks, run on the working-resolution image
 Both are judged on the same data, which neither the cue nor the alternative chose: our ratio-test
 matches verified by a fundamental matrix per pair (MAGSAC++, no intrinsics involved; the
 essential-matrix verification of the pipeline used the cue, so its inliers favour it), merged
-into tracks. Each model is bundle-adjusted on those tracks from its own cameras - the cue's with
+into tracks, of which those seen in three or more views are used when there are enough
+(`judged_tracks`). Each model is bundle-adjusted on those tracks from its own cameras - the cue's with
 its intrinsics fixed, the alternative's with every focal length free - and scored by the
 truncated squared reprojection error over every observation of every track (an observation a
 model cannot explain costs TAU_PX^2), so that both pay for the same observations.
@@ -52,6 +53,9 @@ F_MIN_INLIERS = 15
 #: observations a triangulation may be off before the adjustments (px): loose, as the cue's
 #: cameras can be far off before their own adjustment on these tracks
 START_MAX_ERROR_PX = 8.0
+#: tracks seen in at least three views, when there are this many, are the data both models are
+#: judged on (see `judged_tracks`)
+MIN_MULTI_VIEW_TRACKS = 30
 
 
 @dataclass
@@ -112,6 +116,19 @@ def fundamental_tracks(features: Sequence[Features], raw_matches: Mapping[tuple[
         inl = m[mask.reshape(-1).astype(bool)]
         geos[(a, b)] = TwoViewGeometry(True, matches=inl, num_matches=len(m), num_inliers=len(inl))
     return build_tracks(len(features), geos, sorted(allowed))
+
+
+def judged_tracks(tracks: Sequence[np.ndarray]) -> tuple[list[np.ndarray], str]:
+    """The tracks the comparison is made on: those seen in three or more views when there are
+    MIN_MULTI_VIEW_TRACKS of them, else all. A two-view track has one residual degree of freedom
+    (its distance to the epipolar line), and false matches along an epipolar line - repeated
+    windows on a facade - satisfy any epipolar geometry near the one that selected them: on
+    castle-P19 they made the cue's model (whose poses were fitted to the same matches) look
+    better than the ground truth. A third view checks them by the trifocal geometry."""
+    multi = [t for t in tracks if len(t) >= 3]
+    if len(multi) >= MIN_MULTI_VIEW_TRACKS:
+        return multi, f"{len(multi)} tracks seen in 3+ views"
+    return list(tracks), f"{len(tracks)} tracks (too few seen in 3+ views: {len(multi)})"
 
 
 def self_calibrated_peer(images: Sequence[np.ndarray], seed: int = 0) -> tuple[dict[int, np.ndarray],
@@ -215,6 +232,7 @@ def compare_with_self_calibration(
         if len(tracks) < 20:
             return SelfCalibrationCheck("not run", f"only {len(tracks)} tracks among the views both registered",
                                         peer_seconds=seconds)
+    tracks, data = judged_tracks(tracks)
     n = len(features)
     eye = np.eye(4)
     cue_cams = [cue_intrinsics[k] if k < len(cue_intrinsics) else None for k in range(n)]
@@ -238,11 +256,11 @@ def compare_with_self_calibration(
     df = len(tested)
     statistic = (cost_cue - cost_alt) / sigma2
     threshold = float(chi2.ppf(TEST_LEVEL, df))
-    subset = f" (views {views}; the self-calibrating SfM did not register views {missing})" if missing else ""
+    subset = f"; views {views}, the self-calibrating SfM did not register views {missing}" if missing else ""
     check = SelfCalibrationCheck(
         "replaced" if statistic > threshold else "kept",
         ("the self-calibrated model explains the tracks clearly better" if statistic > threshold
-         else "the cue explains the tracks as well as the self-calibrated model") + subset,
+         else "the cue explains the tracks as well as the self-calibrated model") + f" ({data}{subset})",
         cost_cue, cost_alt, sigma2, float(statistic), threshold, df, n_obs,
         focal_ratio={v: float(alt_fit[1][v].fx / cue_cams[v].fx) for v in views}, peer_seconds=seconds)
     if check.replaced:

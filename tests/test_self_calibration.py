@@ -76,7 +76,8 @@ def test_a_right_cue_is_kept(monkeypatch):
     assert check.statistic < check.threshold
     assert check.df == 4 and check.threshold == pytest.approx(18.467, abs=1e-3)  # chi2(4, 0.999)
     assert not check.intrinsics  # nothing to replace
-    assert all(abs(r - 1.0) < 0.02 for r in check.focal_ratio.values())  # both models agree
+    # both models agree, up to the common drift of four free focal lengths along focal/depth (~2 %)
+    assert all(abs(r - 1.0) < 0.03 for r in check.focal_ratio.values())
 
 
 def test_a_far_cue_is_replaced_by_the_self_calibrated_model(monkeypatch):
@@ -88,7 +89,7 @@ def test_a_far_cue_is_replaced_by_the_self_calibrated_model(monkeypatch):
     check = _compare(cue, cams, poses, feats, raw, monkeypatch)
     assert check.replaced and check.statistic > 10 * check.threshold
     for k in range(4):
-        assert check.intrinsics[k].fx == pytest.approx(cams[k].fx, rel=0.02)
+        assert check.intrinsics[k].fx == pytest.approx(cams[k].fx, rel=0.03)
     est = [check.cam_to_world[k] for k in range(4)]
     # four free focal lengths leave a little focal/depth drift: 0.3 deg here (the noise alone ~0.05)
     assert pose_error_report(est, poses).max_rel_rot_deg < 0.5
@@ -171,3 +172,12 @@ def test_pipeline_replaces_a_far_cue_the_model_selection_cannot_free(toy_room_zo
     assert res.info["cue_intrinsics"]["view_04.png"]["source"] == "vanishing"  # the cue stays on record
     f_gt = {v.name: v.intrinsics.fx for v in zds.views}
     assert res.intrinsics["view_04.png"].fx == pytest.approx(f_gt["view_04.png"], rel=0.1)
+
+
+def test_judged_tracks_prefer_tracks_a_third_view_checks():
+    two = [np.array([[0, k], [1, k]]) for k in range(100)]
+    three = [np.array([[0, k], [1, k], [2, k]]) for k in range(100, 100 + sc.MIN_MULTI_VIEW_TRACKS)]
+    used, why = sc.judged_tracks(two + three)
+    assert len(used) == sc.MIN_MULTI_VIEW_TRACKS and all(len(t) == 3 for t in used) and "3+ views" in why
+    used, why = sc.judged_tracks(two + three[:-1])  # too few: every track
+    assert len(used) == 100 + sc.MIN_MULTI_VIEW_TRACKS - 1 and "too few" in why
