@@ -42,6 +42,11 @@ per view the decision, the focal-length change and the principal-point shift.
 
 Views whose intrinsics are only a guess (the field-of-view prior) are free in every model already
 (refine_poses' `free_intrinsics_views`); they enter no df.
+
+Every model here starts at the solution the cue led to. A cue far enough off puts the poses in
+another basin, from which a freed focal length runs off (FOCAL_RANGE; such a fit counts as no fit)
+instead of coming back: `recon.self_calibration` then compares the chosen model with an
+independently built self-calibrated reconstruction.
 """
 
 from __future__ import annotations

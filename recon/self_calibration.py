@@ -170,11 +170,10 @@ def _truncated_cost(tracks, features, intrinsics, c2w, tau: float) -> tuple[floa
     return float(e2.sum() + (n_obs - len(e2)) * tau ** 2), e2, n_obs
 
 
-def _adjusted(tracks, features, intrinsics: list[Intrinsics], c2w: list[np.ndarray], free: Sequence[int],
-              principal_points: bool = False) -> tuple[list[np.ndarray], list[Intrinsics]] | None:
-    """Bundle adjustment of `tracks` from the cameras (c2w, intrinsics) with the focal lengths (and
-    with `principal_points` the principal points) of `free` refined; None when too little
-    triangulates or a focal length runs off."""
+def _adjusted(tracks, features, intrinsics: list[Intrinsics], c2w: list[np.ndarray], free: Sequence[int]
+              ) -> tuple[list[np.ndarray], list[Intrinsics]] | None:
+    """Bundle adjustment of `tracks` from the cameras (c2w, intrinsics) with the focal lengths of
+    `free` refined; None when too little triangulates or a focal length runs off."""
     from recon.model_selection import FOCAL_RANGE
 
     kept, pts = triangulate_tracks(tracks, features, intrinsics, c2w, max_error_px=START_MAX_ERROR_PX,
@@ -182,8 +181,7 @@ def _adjusted(tracks, features, intrinsics: list[Intrinsics], c2w: list[np.ndarr
     if len(kept) < 10:
         return None
     try:
-        new_c2w, _, _, new_intr = _run_ba(kept, pts, features, intrinsics, c2w, list(free), True, principal_points,
-                                          1.0, 100)
+        new_c2w, _, _, new_intr = _run_ba(kept, pts, features, intrinsics, c2w, list(free), True, False, 1.0, 100)
     except ValueError:
         return None
     ratios = np.array([b.fx / a.fx for a, b in zip(intrinsics, new_intr)])
@@ -239,12 +237,12 @@ def compare_with_self_calibration(
     cue_pose = [np.asarray(cue_cam_to_world[k]) if k in views else eye for k in range(n)]
     alt_cams, alt_pose = list(cue_cams), list(cue_pose)
     for v in views:
-        c = peer_intr[v]
-        # the peer's camera at our working resolution (the same images, so the same size)
-        alt_cams[v] = Intrinsics(c.fx, c.fy, c.cx, c.cy, cue_cams[v].width, cue_cams[v].height)
         alt_pose[v] = peer_c2w[v]
+        if v in tested:  # given intrinsics are held in both models
+            c = peer_intr[v]  # the peer's camera at our working resolution (the same images)
+            alt_cams[v] = Intrinsics(c.fx, c.fy, c.cx, c.cy, cue_cams[v].width, cue_cams[v].height)
     cue_fit = _adjusted(tracks, features, cue_cams, cue_pose, free=[])
-    alt_fit = _adjusted(tracks, features, alt_cams, alt_pose, free=views)
+    alt_fit = _adjusted(tracks, features, alt_cams, alt_pose, free=tested)
     if cue_fit is None or alt_fit is None:
         which = "the cue's" if cue_fit is None else "the self-calibrated"
         return SelfCalibrationCheck("not run", f"{which} adjustment on the verified tracks failed",
@@ -264,7 +262,7 @@ def compare_with_self_calibration(
         cost_cue, cost_alt, sigma2, float(statistic), threshold, df, n_obs,
         focal_ratio={v: float(alt_fit[1][v].fx / cue_cams[v].fx) for v in views}, peer_seconds=seconds)
     if check.replaced:
-        check.intrinsics = {v: alt_fit[1][v] for v in views}
+        check.intrinsics = {v: alt_fit[1][v] for v in tested}
         check.cam_to_world = {v: alt_fit[0][v] for v in views}
     logger.info("self-calibrated alternative: cue %.1f px^2, self-calibrated %.1f px^2 over %d observations "
                 "(statistic %.1f vs chi2(%d, %.3f) = %.1f) -> %s", cost_cue, cost_alt, n_obs, statistic, df,

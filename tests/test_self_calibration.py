@@ -181,3 +181,19 @@ def test_judged_tracks_prefer_tracks_a_third_view_checks():
     assert len(used) == sc.MIN_MULTI_VIEW_TRACKS and all(len(t) == 3 for t in used) and "3+ views" in why
     used, why = sc.judged_tracks(two + three[:-1])  # too few: every track
     assert len(used) == 100 + sc.MIN_MULTI_VIEW_TRACKS - 1 and "too few" in why
+
+
+def test_given_intrinsics_are_held_in_the_alternative(monkeypatch):
+    """Views whose intrinsics were given (tested excludes them) keep them in the self-calibrated
+    model too, and are not among the replaced ones; the df counts the questioned views only."""
+    cams, poses, feats, raw, _ = _scene()
+    cue = list(cams)
+    cue[1] = Intrinsics(cams[1].fx * 0.5, cams[1].fy * 0.5, cams[1].cx, cams[1].cy, 320, 240)
+    peer = ({k: poses[k] for k in range(4)}, {k: Intrinsics(c.fx * 1.1, c.fy * 1.1, c.cx, c.cy, 320, 240)
+                                               for k, c in enumerate(cams)}, 0.0)
+    monkeypatch.setattr(sc, "self_calibrated_peer", lambda images, seed=0: peer)
+    images = [np.zeros((240, 320, 3), np.float32)] * 4
+    check = sc.compare_with_self_calibration(feats, raw, [0, 1, 2, 3], cue, poses, images, tested=[1, 2])
+    assert check.replaced and check.df == 2 and sorted(check.intrinsics) == [1, 2]
+    assert check.focal_ratio[0] == pytest.approx(1.0) and check.focal_ratio[3] == pytest.approx(1.0)
+    assert check.intrinsics[1].fx == pytest.approx(cams[1].fx, rel=0.01)  # anchored by the given views
