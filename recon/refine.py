@@ -630,6 +630,12 @@ def _pnp_c2w(corr: Sequence[tuple[int, np.ndarray]], feats: Features, cam: Intri
     return T, ""
 
 
+#: inliers a pair needs to place a view by its relative pose alone. Nothing cross-checks such a
+#: registration (no track links the view to the model), so only a strong pair is trusted: in the
+#: default pose suite every placement from a pair of >= 120 inliers was within 1.8 deg, while
+#: pairs of 37-97 inliers gave three wrong ones out of six (5.9-22.9 deg: false essential matrices
+#: fitted to repeated structure at 0.4 px)
+CHAIN_MIN_INLIERS = 100
 #: neighbourhood (fraction of the image's long side) in which a pair's point borrows the depth
 #: of the model's points seen in the same view, to scale a pair placed by its relative pose
 PAIR_SCALE_RADIUS = 0.05
@@ -645,12 +651,13 @@ def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries,
     compared in view r with the depths of the model's points within PAIR_SCALE_RADIUS of them in
     the image (depth is locally smooth), median ratio; with no such neighbours, the ratio of the
     median depths in view r (a cruder guess, said so in the returned description). None when no
-    unregistered view has a verified pair of `min_inliers` inliers with a registered one."""
+    unregistered view has a verified pair of CHAIN_MIN_INLIERS (and `min_inliers`) inliers with a
+    registered one."""
     from scipy.spatial import cKDTree
 
     best = None
     for (i, j), g in geometries.items():
-        if not g.ok or g.num_inliers < min_inliers:
+        if not g.ok or g.num_inliers < max(min_inliers, CHAIN_MIN_INLIERS):
             continue
         if i in reg and j in unregistered:
             r, v = i, j

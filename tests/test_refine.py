@@ -211,3 +211,16 @@ def test_incremental_init_does_not_chain_a_view_whose_intrinsics_are_guessed():
     inc = incremental_init(cams, feats, geos, local_ba=False, guessed=[2])
     assert inc.seed_pair == (0, 1) and inc.registered == [0, 1]
     assert "shares no triangulated track" in inc.reasons[2] and not inc.placements
+
+
+def test_incremental_init_chains_only_by_a_strong_pair():
+    """A pair of fewer than CHAIN_MIN_INLIERS inliers places nothing (no cross-check exists)."""
+    from recon import refine
+
+    cams, poses, feats, geos = _chain_scene(overlap=True)
+    weak = min(geos, key=lambda k: geos[k].num_inliers)
+    g = geos[weak]
+    g.matches = g.matches[: refine.CHAIN_MIN_INLIERS - 1]
+    g.num_inliers = len(g.matches)
+    inc = refine.incremental_init(cams, feats, geos, local_ba=False)
+    assert len(inc.registered) == 2 and not inc.placements
