@@ -642,7 +642,7 @@ class Refinement:
 
 
 def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], opts: ReconOptions,
-               timings: dict[str, float]) -> Refinement:
+               timings: dict[str, float], peer: Any = None) -> Refinement:
     """Bundle adjustment over the feature tracks, initialised by the aligned poses; intrinsics
     held fixed except the views whose intrinsics are only a guess (or all focal lengths with
     `optimize_focal`). Then model selection (`opts.select_intrinsics`, recon.model_selection):
@@ -679,8 +679,8 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
     for k in recon_idx:
         final[k] = res.cam_to_world[k]
     check = None
-    if opts.self_calibration and opts.select_intrinsics and not opts.optimize_focal:
-        check = _self_calibration_stage(views, work, pm, res, feat_cams, recon_idx, guessed, opts, timings)
+    if _wants_self_calibration(views, opts):
+        check = _self_calibration_stage(views, work, pm, res, feat_cams, recon_idx, guessed, opts, timings, peer)
     if res.intrinsics is not None or refined:
         for k in sorted(set(recon_idx if opts.optimize_focal else guessed) | set(refined)):
             if res.intrinsics is not None and k not in refined:
@@ -695,10 +695,36 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
     return Refinement(res, final, feat_cams, changed, check)
 
 
+def _is_given(view: InputView) -> bool:
+    return view.source.split("+")[0].startswith(("given", "file"))
+
+
+def _wants_self_calibration(views: list[InputView], opts: ReconOptions) -> bool:
+    return (opts.self_calibration and opts.select_intrinsics and opts.refine and not opts.optimize_focal
+            and not all(_is_given(v) for v in views))
+
+
+def _start_self_calibrated_peer(views: list[InputView], work, opts: ReconOptions):
+    """The self-calibrating SfM of recon.self_calibration on every working image, started in a
+    thread (pycolmap releases the GIL) so that it runs beside the pairs and the alignment; a
+    future, or None when the comparison will not run."""
+    if not _wants_self_calibration(views, opts):
+        return None
+    from concurrent.futures import ThreadPoolExecutor
+
+    from recon.self_calibration import self_calibrated_peer
+
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="selfcal")
+    future = pool.submit(self_calibrated_peer, [w.image for w in work], opts.seed)
+    pool.shutdown(wait=False)  # the one task runs on; nothing else is queued
+    return future
+
+
 def _self_calibration_stage(views: list[InputView], work, pm, res, feat_cams: list[Intrinsics], recon_idx: list[int],
-                            guessed: list[int], opts: ReconOptions, timings: dict[str, float]):
+                            guessed: list[int], opts: ReconOptions, timings: dict[str, float], peer=None):
     """recon.self_calibration on the cue model left by the model selection (guessed views with their
-    refined values); the views whose intrinsics were given are held in both models."""
+    refined values); the views whose intrinsics were given are held in both models. peer: the
+    future of `_start_self_calibrated_peer`."""
     from recon.self_calibration import compare_with_self_calibration
 
     t0 = time.perf_counter()
@@ -706,9 +732,11 @@ def _self_calibration_stage(views: list[InputView], work, pm, res, feat_cams: li
     if res.intrinsics is not None:
         for k in guessed:
             cams[k] = res.intrinsics[k]
-    tested = [k for k in recon_idx if not views[k].source.split("+")[0].startswith(("given", "file"))]
+    tested = [k for k in recon_idx if not _is_given(views[k])]
+    if peer is not None and len(recon_idx) < len(work):
+        peer = None  # views were left out: the alternative is built on the reconstructed ones alone
     check = compare_with_self_calibration(pm.features, pm.raw_matches, recon_idx, cams, res.cam_to_world,
-                                          [w.image for w in work], tested, seed=opts.seed)
+                                          [w.image for w in work], tested, seed=opts.seed, peer=peer)
     timings["self_calibration_s"] = time.perf_counter() - t0
     return check
 
@@ -787,6 +815,7 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     t0 = time.perf_counter()
     work = working_views(views, opts)
     timings["prepare_s"] = time.perf_counter() - t0
+    peer = _start_self_calibrated_peer(views, work, opts)
     pairs, max_ppv = pair_graph(len(work), opts)
     t0 = time.perf_counter()
     pm = pairwise_pointmaps(work, pairs, opts, max_ppv)
@@ -811,7 +840,7 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     recon_idx = sorted(index_of[n] for n in scene.view_names)
     scene = _in_view_order(scene, [views[k].name for k in recon_idx])
     aligned = list(scene.cam_to_world)
-    ref = refinement(views, work, pm, scene, recon_idx, opts, timings)
+    ref = refinement(views, work, pm, scene, recon_idx, opts, timings, peer)
     if ref.self_calibration is not None and ref.self_calibration.replaced:
         return _rebuilt_with_self_calibration(views, recon_idx, ref, opts, skipped, timings)
     scene_out = Scene(view_names=scene.view_names, cam_to_world=[ref.cam_to_world[k] for k in recon_idx],

@@ -199,11 +199,15 @@ def compare_with_self_calibration(
     images: Sequence[np.ndarray],
     tested: Sequence[int],
     seed: int = 0,
+    peer: Any = None,
 ) -> SelfCalibrationCheck:
     """The test of the module docstring. views: the reconstructed view indices; cue_intrinsics /
     cue_cam_to_world: the cue model's cameras per view index (working resolution; guessed views
     may already carry refined values); images: the working-resolution images per view index;
-    tested: the views whose cue is questioned (not given intrinsics) - their number is the df."""
+    tested: the views whose cue is questioned (not given intrinsics) - their number is the df.
+    peer: the `self_calibrated_peer` result on ALL the images, or a future of it (the pipeline
+    starts it in a thread while the pairs and the alignment run); None: computed here on the
+    reconstructed views."""
     from scipy.stats import chi2
 
     views = [int(v) for v in views]
@@ -214,12 +218,15 @@ def compare_with_self_calibration(
     if len(tracks) < 20:
         return SelfCalibrationCheck("not run", f"only {len(tracks)} tracks verified without intrinsics")
     try:
-        peer_c2w, peer_intr, seconds = self_calibrated_peer([images[v] for v in views], seed=seed)
+        if peer is None:
+            peer_c2w, peer_intr, seconds = self_calibrated_peer([images[v] for v in views], seed=seed)
+            peer_c2w = {views[pos]: T for pos, T in peer_c2w.items()}
+            peer_intr = {views[pos]: c for pos, c in peer_intr.items()}
+        else:
+            peer_c2w, peer_intr, seconds = peer.result() if hasattr(peer, "result") else peer
     except Exception as exc:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors
         return SelfCalibrationCheck("not run", f"self-calibrating SfM failed ({exc})")
-    missing = [v for n, v in enumerate(views) if n not in peer_c2w]
-    peer_c2w = {views[pos]: T for pos, T in peer_c2w.items()}
-    peer_intr = {views[pos]: c for pos, c in peer_intr.items()}
+    missing = [v for v in views if v not in peer_c2w]
     views = [v for v in views if v in peer_c2w]  # compared on the views both registered
     tested = [v for v in tested if v in peer_c2w]
     if len(views) < 2 or not tested:
