@@ -73,6 +73,33 @@ def triangulate_observations(points_normalised: list[np.ndarray], world_to_cam: 
     return out
 
 
+def pnp_cam_to_world(points_world: np.ndarray, pixels: np.ndarray, K: np.ndarray, threshold_px: float,
+                     iterations: int, confidence: float, min_inliers: int) -> tuple[np.ndarray | None, int]:
+    """Camera-to-world 4x4 (OpenCV axes) from 3-D/2-D correspondences: SQPnP in RANSAC (OpenCV),
+    then Levenberg-Marquardt on the inliers. Returns (pose, inliers); the pose is None when RANSAC
+    fails or finds fewer than `min_inliers`."""
+    import cv2
+
+    obj = np.ascontiguousarray(points_world, dtype=np.float64)
+    img = np.ascontiguousarray(pixels, dtype=np.float64)
+    try:
+        found, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=int(iterations),
+                                                    reprojectionError=float(threshold_px),
+                                                    confidence=float(confidence), flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error:
+        return None, 0
+    n_inl = 0 if inl is None else len(inl)
+    if not found or inl is None or n_inl < min_inliers:
+        return None, n_inl
+    idx = inl.reshape(-1)
+    rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], K, None, rvec, tvec)
+    R_wc, _ = cv2.Rodrigues(rvec)
+    T = np.eye(4)
+    T[:3, :3] = R_wc.T
+    T[:3, 3] = -R_wc.T @ tvec.reshape(3)
+    return T, n_inl
+
+
 def look_at(centre: Sequence[float], target: Sequence[float], up: Sequence[float] = (0.0, -1.0, 0.0),
             roll: float = 0.0) -> np.ndarray:
     """Camera-to-world 4x4 (OpenCV camera axes) of a camera at `centre` looking at `target`.

@@ -62,7 +62,8 @@ class TwoViewGeometry:
         }
 
 
-def _rays(intr: Intrinsics, pts: np.ndarray) -> np.ndarray:
+def unit_rays(intr: Intrinsics, pts: np.ndarray) -> np.ndarray:
+    """Unit viewing rays (camera frame) of pixels (N, 2) under `intr`."""
     x = (pts[:, 0] - intr.cx) / intr.fx
     y = (pts[:, 1] - intr.cy) / intr.fy
     r = np.stack([x, y, np.ones_like(x)], axis=1)
@@ -155,7 +156,7 @@ def estimate_two_view(
         return TwoViewGeometry(False, "zero baseline", num_matches=n)
     t = t / nt
     # Inliers by reprojection of triangulated points, cheirality, then degeneracy checks.
-    r1, r2 = _rays(intr1, p1), _rays(intr2, p2)
+    r1, r2 = unit_rays(intr1, p1), unit_rays(intr2, p2)
     X, ang = triangulate_rays(r1, r2, R, t)
     err = _reproj_error(intr1, intr2, p1, p2, X, R, t)
     inl = mask & (err < 2.0 * max_error_px)

@@ -172,6 +172,13 @@ class _Fit:
 FOCAL_RANGE = 10.0
 
 
+def focal_ran_off(start: Sequence[Intrinsics], result: Sequence[Intrinsics]) -> bool:
+    """True when a focal length of `result` is not finite or left [start / FOCAL_RANGE, start x
+    FOCAL_RANGE] (an adjustment that diverged along an unconstrained direction)."""
+    ratios = np.array([b.fx / a.fx for a, b in zip(start, result)])
+    return not (np.isfinite(ratios).all() and (ratios > 1 / FOCAL_RANGE).all() and (ratios < FOCAL_RANGE).all())
+
+
 def _fit(name, tracks, start: _Fit | RefineResult, features, intrinsics, variable, focal, pp,
          n_extra_params) -> _Fit | None:
     """The adjustment with the cameras `variable` free (focal / principal point), from `start`;
@@ -182,9 +189,9 @@ def _fit(name, tracks, start: _Fit | RefineResult, features, intrinsics, variabl
     except ValueError as exc:  # calib.camera.Intrinsics rejects a non-positive focal length
         logger.info("model selection: %s diverged (%s)", name, exc)
         return None
-    ratios = np.array([b.fx / a.fx for a, b in zip(intrinsics, intr)])
-    if not (np.isfinite(ratios).all() and (ratios > 1 / FOCAL_RANGE).all() and (ratios < FOCAL_RANGE).all()):
-        logger.info("model selection: %s diverged (focal ratios %s)", name, np.round(ratios, 3).tolist())
+    if focal_ran_off(intrinsics, intr):
+        logger.info("model selection: %s diverged (focal ratios %s)", name,
+                    [round(b.fx / a.fx, 3) for a, b in zip(intrinsics, intr)])
         return None
     cost, oc, e2 = _robust_cost(_reprojection_errors(tracks, pts, features, intr, c2w))
     n_params = 3 * len(tracks) + 6 * _n_views(tracks) - 7 + n_extra_params

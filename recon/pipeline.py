@@ -759,7 +759,7 @@ def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[In
     try:
         sel = select_intrinsics(res, feat_cams, pm.features, recon_idx, guessed, suspects, sigmas, unanchored,
                                 all_tracks=build_tracks(len(pm.features), pm.geometries, recon_idx),
-                                exact=[k for k in recon_idx if views[k].source.split("+")[0].startswith(("given", "file"))])
+                                exact=[k for k in recon_idx if _is_given(views[k])])
     except ValueError as exc:
         logger.warning("model selection of the intrinsics skipped: %s", exc)
         res.selection = {"skipped": str(exc)}
@@ -846,8 +846,7 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     scene_out = Scene(view_names=scene.view_names, cam_to_world=[ref.cam_to_world[k] for k in recon_idx],
                       intrinsics=scene.intrinsics, depth=scene.depth, conf=scene.conf, masks=scene.masks,
                       metric=scene.metric, skipped=dict(skipped), loss=scene.loss, info=scene.info)
-    cue = {views[k].name: {"intrinsics": views[k].intrinsics.to_dict(), "source": views[k].source,
-                           "confidence": views[k].confidence} for k in recon_idx}
+    cue = _cue_record(views, recon_idx)
     # full-resolution intrinsics (estimated values flow back where they were optimised)
     for n, k in enumerate(recon_idx):
         if opts.optimize_focal or k in ref.changed:
@@ -863,6 +862,12 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
                           list(pairs), timings, align_images, info=info)
 
 
+def _cue_record(views: list[InputView], idx: Sequence[int]) -> dict[str, dict[str, Any]]:
+    """{name: the intrinsics each view came in with, their source and confidence} (the report's cue)."""
+    return {views[k].name: {"intrinsics": views[k].intrinsics.to_dict(), "source": views[k].source,
+                            "confidence": views[k].confidence} for k in idx}
+
+
 def _rebuilt_with_self_calibration(views: list[InputView], recon_idx: list[int], ref: Refinement, opts: ReconOptions,
                                    skipped: dict[str, str], timings: dict[str, float]) -> Reconstruction:
     """The reconstruction again, from the pairs on, with the self-calibrated intrinsics in place of
@@ -873,8 +878,7 @@ def _rebuilt_with_self_calibration(views: list[InputView], recon_idx: list[int],
 
     check = ref.self_calibration
     names = {k: views[k].name for k in recon_idx}
-    cue = {views[k].name: {"intrinsics": views[k].intrinsics.to_dict(), "source": views[k].source,
-                           "confidence": views[k].confidence} for k in recon_idx}
+    cue = _cue_record(views, recon_idx)
     first_selection = (ref.result.selection if ref.result is not None else None) or {}
     logger.warning("the self-calibrated reconstruction explains the tracks clearly better than the intrinsic cue "
                    "(statistic %.1f > %.1f): reconstructing again with its intrinsics", check.statistic,

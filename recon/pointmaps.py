@@ -403,11 +403,11 @@ def sparse_pointmaps(
     """Pointmaps from the triangulated inlier matches only (fallback when dense stereo fails):
     each match sets the pixel of the alignment grid nearest to its keypoint, on that pixel's ray at
     the triangulated depth. conf = 1 + 9 * min(1, angle / 5 deg)."""
-    from recon.features import _rays, triangulate_rays
+    from recon.features import triangulate_rays, unit_rays
 
     p1 = feats[0].keypoints[geo.matches[:, 0]]
     p2 = feats[1].keypoints[geo.matches[:, 1]]
-    X, ang = triangulate_rays(_rays(v1.intrinsics, p1), _rays(v2.intrinsics, p2), geo.R, geo.t)
+    X, ang = triangulate_rays(unit_rays(v1.intrinsics, p1), unit_rays(v2.intrinsics, p2), geo.R, geo.t)
     X2c = X @ geo.R.T + geo.t
     good = (X[:, 2] > 0) & (X2c[:, 2] > 0) & (ang > 0)
     out = []

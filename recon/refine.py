@@ -21,7 +21,7 @@ import numpy as np
 
 from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
 from calib.geometry import triangulate_linear
-from recon.features import Features, TwoViewGeometry
+from recon.features import Features, TwoViewGeometry, triangulate_rays, unit_rays
 from recon.pycolmap_bridge import (
     c2w_from_rigid,
     image_cam_from_world,
@@ -606,28 +606,15 @@ def incremental_init(
 
 def _pnp_c2w(corr: Sequence[tuple[int, np.ndarray]], feats: Features, cam: Intrinsics, error_px: float,
              min_inliers: int) -> tuple[np.ndarray | None, str]:
-    """Camera-to-world pose from (keypoint index, world point) correspondences: SQPnP in RANSAC,
-    then LM on the inliers -> (pose, "") or (None, why)."""
-    import cv2
+    """Camera-to-world pose from (keypoint index, world point) correspondences
+    (calib.geometry.pnp_cam_to_world) -> (pose, "") or (None, why)."""
+    from calib.geometry import pnp_cam_to_world
 
     obj = np.array([X for _, X in corr], dtype=np.float64)
     img = feats.keypoints[[kp for kp, _ in corr]].astype(np.float64)
-    try:
-        found, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, cam.K, None, iterationsCount=2000,
-                                                    reprojectionError=error_px, confidence=0.9999,
-                                                    flags=cv2.SOLVEPNP_SQPNP)
-    except cv2.error as exc:
-        found, inl = False, None
-        logger.debug("PnP failed: %s", exc)
-    if not found or inl is None or len(inl) < min_inliers:
-        return None, f"PnP found {0 if inl is None else len(inl)} inliers (< {min_inliers})"
-    idx = inl.reshape(-1)
-    rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], cam.K, None, rvec, tvec)
-    R, _ = cv2.Rodrigues(rvec)
-    T = np.eye(4)
-    T[:3, :3] = R.T
-    T[:3, 3] = (-R.T @ tvec).reshape(3)
-    return T, ""
+    T, n_inl = pnp_cam_to_world(obj, img, cam.K, error_px, iterations=2000, confidence=0.9999,
+                                min_inliers=min_inliers)
+    return (T, "") if T is not None else (None, f"PnP found {n_inl} inliers (< {min_inliers})")
 
 
 #: inliers a pair needs to place a view by its relative pose alone. Nothing cross-checks such a
@@ -672,17 +659,11 @@ def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries,
     r, v, g, (i, j) = best
     # pose of v in r's frame at unit baseline (TwoViewGeometry: X_j = R X_i + t)
     T_rel = g.cam2_to_cam1 if i == r else np.vstack([np.column_stack([g.R, g.t]), [0, 0, 0, 1]])
-    kp_r = features[r].keypoints[g.matches[:, 0 if i == r else 1]].astype(np.float64)
-    kp_v = features[v].keypoints[g.matches[:, 1 if i == r else 0]].astype(np.float64)
-
-    def normalised(kp: np.ndarray, cam: Intrinsics) -> np.ndarray:
-        return np.column_stack([(kp[:, 0] - cam.cx) / cam.fx, (kp[:, 1] - cam.cy) / cam.fy])
-
-    P = np.stack([np.eye(4)[:3], np.linalg.inv(T_rel)[:3]])
-    xn = np.stack([normalised(kp_r, intrinsics[r]), normalised(kp_v, intrinsics[v])], axis=1)
-    Xh = triangulate_linear(xn, np.broadcast_to(P, (len(xn), 2, 3, 4)))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z_pair = Xh[:, 2] / Xh[:, 3]
+    kp_i = features[i].keypoints[g.matches[:, 0]].astype(np.float64)
+    kp_j = features[j].keypoints[g.matches[:, 1]].astype(np.float64)
+    X_i, _ = triangulate_rays(unit_rays(intrinsics[i], kp_i), unit_rays(intrinsics[j], kp_j), g.R, g.t)
+    X_r = X_i if i == r else X_i @ g.R.T + g.t  # the pair's points in camera r
+    kp_r, z_pair = (kp_i if i == r else kp_j), X_r[:, 2]
     ok = np.isfinite(z_pair) & (z_pair > 0)
     # the model's points seen in view r: pixel and depth in r's camera frame
     w2c = np.linalg.inv(c2w[r])

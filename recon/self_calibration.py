@@ -174,7 +174,7 @@ def _adjusted(tracks, features, intrinsics: list[Intrinsics], c2w: list[np.ndarr
               ) -> tuple[list[np.ndarray], list[Intrinsics]] | None:
     """Bundle adjustment of `tracks` from the cameras (c2w, intrinsics) with the focal lengths of
     `free` refined; None when too little triangulates or a focal length runs off."""
-    from recon.model_selection import FOCAL_RANGE
+    from recon.model_selection import focal_ran_off
 
     kept, pts = triangulate_tracks(tracks, features, intrinsics, c2w, max_error_px=START_MAX_ERROR_PX,
                                    min_angle_deg=0.5)
@@ -184,10 +184,7 @@ def _adjusted(tracks, features, intrinsics: list[Intrinsics], c2w: list[np.ndarr
         new_c2w, _, _, new_intr = _run_ba(kept, pts, features, intrinsics, c2w, list(free), True, False, 1.0, 100)
     except ValueError:
         return None
-    ratios = np.array([b.fx / a.fx for a, b in zip(intrinsics, new_intr)])
-    if not (np.isfinite(ratios).all() and (ratios > 1 / FOCAL_RANGE).all() and (ratios < FOCAL_RANGE).all()):
-        return None
-    return new_c2w, new_intr
+    return None if focal_ran_off(intrinsics, new_intr) else (new_c2w, new_intr)
 
 
 def compare_with_self_calibration(
@@ -214,9 +211,6 @@ def compare_with_self_calibration(
     tested = [int(v) for v in tested if int(v) in views]
     if not tested:
         return SelfCalibrationCheck("not run", "every view's intrinsics are given")
-    tracks = fundamental_tracks(features, raw_matches, views)
-    if len(tracks) < 20:
-        return SelfCalibrationCheck("not run", f"only {len(tracks)} tracks verified without intrinsics")
     try:
         if peer is None:
             peer_c2w, peer_intr, seconds = self_calibrated_peer([images[v] for v in views], seed=seed)
@@ -232,15 +226,15 @@ def compare_with_self_calibration(
     if len(views) < 2 or not tested:
         return SelfCalibrationCheck("not run", f"the self-calibrating SfM did not register views {missing}",
                                     peer_seconds=seconds)
-    if missing:
-        tracks = fundamental_tracks(features, raw_matches, views)
-        if len(tracks) < 20:
-            return SelfCalibrationCheck("not run", f"only {len(tracks)} tracks among the views both registered",
-                                        peer_seconds=seconds)
+    tracks = fundamental_tracks(features, raw_matches, views)
+    if len(tracks) < 20:
+        among = " among the views both registered" if missing else ""
+        return SelfCalibrationCheck("not run", f"only {len(tracks)} tracks verified without intrinsics{among}",
+                                    peer_seconds=seconds)
     tracks, data = judged_tracks(tracks)
     n = len(features)
     eye = np.eye(4)
-    cue_cams = [cue_intrinsics[k] if k < len(cue_intrinsics) else None for k in range(n)]
+    cue_cams = list(cue_intrinsics)
     cue_pose = [np.asarray(cue_cam_to_world[k]) if k in views else eye for k in range(n)]
     alt_cams, alt_pose = list(cue_cams), list(cue_pose)
     for v in views:

@@ -31,31 +31,17 @@ def robust_sim3(src: np.ndarray, dst: np.ndarray, w: np.ndarray, rng: np.random.
 
 
 def pnp_c2w(points_world: np.ndarray, pixels: np.ndarray, cam: Intrinsics, rng: np.random.Generator) -> np.ndarray | None:
-    """Camera-to-world pose from 3-D/2-D correspondences (SQPnP in RANSAC, LM refinement)."""
-    import cv2
+    """Camera-to-world pose from 3-D/2-D correspondences (calib.geometry.pnp_cam_to_world on at
+    most 5000 of them, threshold 1 % of the long side, at least 2 px)."""
+    from calib.geometry import pnp_cam_to_world
 
     if points_world.shape[0] < 6:
         return None
     if points_world.shape[0] > 5000:
         sel = rng.choice(points_world.shape[0], 5000, replace=False)
         points_world, pixels = points_world[sel], pixels[sel]
-    obj = np.ascontiguousarray(points_world, dtype=np.float64)
-    img = np.ascontiguousarray(pixels, dtype=np.float64)
-    K = cam.K
     thr = max(2.0, 0.01 * max(cam.width, cam.height))
-    try:
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=200, reprojectionError=thr,
-                                                 confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
-    except cv2.error:
-        return None
-    if not ok or inl is None or len(inl) < 6:
-        return None
-    inl = inl[:, 0]
-    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
-    R_wc, _ = cv2.Rodrigues(rvec)
-    T = np.eye(4)
-    T[:3, :3] = R_wc.T
-    T[:3, 3] = -R_wc.T @ tvec[:, 0]
+    T, _ = pnp_cam_to_world(points_world, pixels, cam.K, thr, iterations=200, confidence=0.999, min_inliers=6)
     return T
 
 
