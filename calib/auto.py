@@ -9,7 +9,10 @@ prior (`calib.prior`, always flagged as a guess). Each result records its source
 in [0, 1] and the values of every other candidate that was computed (in "auto" the
 vanishing-point estimate of every image is computed as a cross-check: a multi-view focal that
 disagrees with a confident one by more than 30 % keeps its value with half the confidence, and a
-low-confidence one that a confident one confirms within 5 % is taken).
+low-confidence one that a confident one confirms within 5 % is taken). A multi-view confidence is
+reported at its bundle adjustment's precision only when the estimate is corroborated (the
+vanishing points and the other principal-point model give the same focal length within 5 %), at
+0.6 of it otherwise (`corroborated_confidence`): a precise estimate can still be biased.
 Intrinsics are in each image's own pixel frame (EXIF orientation applied), OpenCV convention.
 """
 
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +56,11 @@ DISAGREEMENT_FACTOR = 1.3
 #: factor is taken (its confidence raised to MIN_MULTIVIEW_CONFIDENCE): two independent estimators
 #: agree, and the multi-view one also carries the jointly estimated principal point.
 AGREEMENT_FACTOR = 1.05
+#: A multi-view focal is corroborated when the other estimates agree within this (relative; the
+#: tolerance the confidence speaks of: e_f <= 5 %), see `corroborated_confidence`.
+CORROBORATION_TOLERANCE = 0.05
+#: The share of its precision's confidence an uncorroborated multi-view estimate reports.
+UNCORROBORATED_FACTOR = 0.6
 
 
 @dataclass
@@ -152,6 +161,40 @@ def _names_and_sizes(images: Sequence[Any]) -> tuple[list[str], list[tuple[int, 
             sizes.append((rgb.shape[1], rgb.shape[0]))
             inputs.append(rgb)
     return names, sizes, inputs
+
+
+def corroborated_confidence(precision: float, multiview: Intrinsics, vanishing: Intrinsics | None,
+                            vanishing_confidence: float, other_pp_model_focal_ratio: float | None,
+                            checked: bool = True) -> tuple[float, str]:
+    """(reported confidence, note) of a multi-view estimate whose bundle adjustment claims
+    `precision` (calib.multiview.result: 0.9 at a precise focal length).
+
+    The adjustment's sigma is a precision: it does not cover a bias of the data (a misassigned
+    facade direction slides every focal length and principal point together; the suite's
+    castle-P19 runs had sigmas of 0.3-0.9 % at errors of 5-39 %). The estimate is CORROBORATED when
+    (1) an independent estimator, the image's own vanishing points (confidence >=
+    MIN_VANISHING_CONFIDENCE), gives the same focal length within CORROBORATION_TOLERANCE, and (2)
+    the focal length does not hang on the principal-point model: the alternative model of the
+    multi-view model check (principal points at the centre vs estimated; both explain the tracks)
+    gives the same focal length within the same tolerance. A corroborated estimate keeps its
+    precision's confidence; any other keeps UNCORROBORATED_FACTOR of it, at most 0.9 x 0.6 = 0.54
+    (the share of such estimates within 5 % was about one half over both default suites)."""
+    tol = math.log1p(CORROBORATION_TOLERANCE)
+    reasons = []
+    if not checked:
+        reasons.append("the vanishing points were not computed")
+    elif vanishing is None or vanishing_confidence < MIN_VANISHING_CONFIDENCE:
+        reasons.append("no confident vanishing-point focal to compare with")
+    elif abs(math.log(multiview.fx / vanishing.fx)) > tol:
+        reasons.append(f"the vanishing-point focal differs by {100 * (vanishing.fx / multiview.fx - 1):+.1f} %")
+    if other_pp_model_focal_ratio is not None and abs(math.log(other_pp_model_focal_ratio)) > tol:
+        reasons.append(f"the other principal-point model's focal differs by {100 * (other_pp_model_focal_ratio - 1):+.1f} %")
+    if not reasons:
+        return precision, (f"multiview focal corroborated (vanishing points within "
+                           f"{100 * CORROBORATION_TOLERANCE:.0f} %, independent of the principal-point model)")
+    reported = precision * UNCORROBORATED_FACTOR
+    return reported, (f"multiview focal not corroborated ({'; '.join(reasons)}): confidence {precision:.2f} "
+                      f"x {UNCORROBORATED_FACTOR} = {reported:.2f}")
 
 
 def _candidate(cam: Intrinsics | None, confidence: float, note: str = "") -> dict[str, Any]:
@@ -297,13 +340,25 @@ def calibrate(
                                     f"multiview focal confirmed by the vanishing points (within "
                                     f"{100 * (max(ratio, 1 / ratio) - 1):.1f} %); confidence raised to {conf:.2f}"
                                 )
-                    candidates[k]["multiview"] = _candidate(est.intrinsics, conf, est.note)
+                    reported = conf
+                    if method == "auto":
+                        vp_est = run_vanishing(k) if vanishing_candidates else None
+                        reported, why = corroborated_confidence(
+                            conf, est.intrinsics, None if vp_est is None else vp_est.intrinsics,
+                            0.0 if vp_est is None else vp_est.confidence,
+                            est.extra.get("other_pp_model_focal_ratio"), vanishing_candidates)
+                        if why:
+                            notes[k].append(why)
+                    candidates[k]["multiview"] = dict(_candidate(est.intrinsics, reported, est.note),
+                                                      precision_confidence=float(conf))
+                    # the choice below goes by the precision (as the thresholds were set); the
+                    # result reports the corroborated confidence
                     if k in learned and learned[k].confidence >= conf:
                         notes[k].append(f"dmcalib (confidence {learned[k].confidence:.2f}) preferred to multiview "
                                         f"(confidence {conf:.2f})")
                         take(k, learned[k].intrinsics, "dmcalib", learned[k].confidence)
                     elif conf >= MIN_MULTIVIEW_CONFIDENCE or method == "multiview" or k in learned:
-                        take(k, est.intrinsics, "multiview", conf)
+                        take(k, est.intrinsics, "multiview", reported)
                     else:
                         notes[k].append(f"multiview: confidence {conf:.2f} too low (focal poorly constrained)")
                 else:

@@ -741,6 +741,15 @@ def _self_calibration_stage(views: list[InputView], work, pm, res, feat_cams: li
     return check
 
 
+def _precision_confidence(view: InputView) -> float:
+    """The confidence the cue's own precision claims: a multi-view estimate's bundle-adjustment
+    precision before the corroboration (calib.auto.corroborated_confidence; the selection tests
+    against that precision and takes the estimators' disagreement as its own evidence, in
+    `cue_suspects`), else the reported confidence."""
+    cand = (view.candidates or {}).get(view.source.split("+")[0]) or {}
+    return float(cand.get("precision_confidence", view.confidence))
+
+
 def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[Intrinsics], recon_idx: list[int],
                              guessed: list[int], timings: dict[str, float]):
     """Model selection after the fixed-cue adjustment. Updates `feat_cams` (in place) for the views
@@ -750,9 +759,10 @@ def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[In
     from recon.refine import refine_poses
 
     t0 = time.perf_counter()
+    precision = {k: _precision_confidence(views[k]) for k in recon_idx}
     suspects = cue_suspects({k: views[k].candidates for k in recon_idx}, {k: views[k].source for k in recon_idx},
-                            {k: views[k].confidence for k in recon_idx})
-    sigmas = {k: cue_focal_sigma(views[k].source, views[k].confidence) for k in recon_idx}
+                            precision)
+    sigmas = {k: cue_focal_sigma(views[k].source, precision[k]) for k in recon_idx}
     unanchored = all(views[k].source.split("+")[0] == "prior" for k in recon_idx)
     from recon.refine import build_tracks
 

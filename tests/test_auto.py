@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from calib import calibrate
-from calib.auto import PRIOR_CONFIDENCE, CalibrationError, prior_intrinsics, read_intrinsics_file
+from calib.auto import (
+    PRIOR_CONFIDENCE,
+    UNCORROBORATED_FACTOR,
+    CalibrationError,
+    prior_intrinsics,
+    read_intrinsics_file,
+)
 from calib.camera import Intrinsics
 
 
@@ -131,8 +137,50 @@ def test_low_confidence_multiview_goes_before_the_prior(monkeypatch):
     monkeypatch.setattr(vp_mod, "calibrate_vanishing", lambda *a, **k: NoVP())
     results = calibrate([np.zeros((480, 640, 3)), np.zeros((480, 640, 3))])
     assert [r.source for r in results] == ["multiview", "multiview"]
-    assert results[0].intrinsics == cams[0] and results[0].confidence == pytest.approx(0.15)
-    assert results[1].intrinsics == cams[1] and results[1].confidence == pytest.approx(0.5)
+    # nothing corroborates them (no vanishing points): reported at 0.6 of their precision
+    assert results[0].intrinsics == cams[0] and results[0].confidence == pytest.approx(0.15 * UNCORROBORATED_FACTOR)
+    assert results[1].intrinsics == cams[1] and results[1].confidence == pytest.approx(0.5 * UNCORROBORATED_FACTOR)
+    assert results[1].candidates["multiview"]["precision_confidence"] == pytest.approx(0.5)
+    assert any("not corroborated" in note for note in results[1].notes)
+
+
+@pytest.mark.parametrize("vp_focal, other_pp_ratio, corroborated", [
+    (1030.0, None, True),    # the vanishing points agree (3 %), no other principal-point model
+    (1030.0, 1.04, True),    # both agree within 5 %
+    (1080.0, None, False),   # the vanishing points differ by 8 %
+    (1030.0, 1.10, False),   # the focal hangs on the principal-point model (10 %)
+])
+def test_confidence_is_the_precision_only_when_corroborated(monkeypatch, vp_focal, other_pp_ratio, corroborated):
+    """A precise multi-view focal (0.85) keeps that confidence only when the image's vanishing points
+    and the other principal-point model confirm it within 5 %; otherwise 0.6 of it (< 0.7)."""
+    import calib.multiview as mv_mod
+    import calib.vanishing as vp_mod
+    from calib.multiview import MultiViewResult
+
+    cams = [Intrinsics(1000.0, 1000.0, 330.0, 250.0, 640, 480), Intrinsics(1000.0, 1000.0, 310.0, 230.0, 640, 480)]
+    check = None if other_pp_ratio is None else {"kept_estimated": True,
+                                                 "centre_over_estimated_focal": [other_pp_ratio, 1.0]}
+
+    def fake_multiview(inputs, options=None, known=None, initial=None):
+        return MultiViewResult(intrinsics=list(cams), confidence=[0.85, 0.85], principal_point_estimated=[True, True],
+                               focal_sigma_rel=[0.008] * 2, pp_sigma_px=[5.0] * 2, pair_focals=[[], []],
+                               unconstrained={}, cam_from_world=[np.eye(4)] * 2,
+                               stats={"principal_point_check": check})
+
+    class VP:
+        n_orthogonal, principal_point_estimated, confidence = 3, False, 0.5
+
+        def __init__(self, f):
+            self.intrinsics = Intrinsics.centred(f, 640, 480)
+
+    monkeypatch.setattr(mv_mod, "calibrate_multiview", fake_multiview)
+    monkeypatch.setattr(vp_mod, "calibrate_vanishing", lambda *a, **k: VP(vp_focal))
+    r0, _ = calibrate([np.zeros((480, 640, 3)), np.zeros((480, 640, 3))])
+    assert r0.source == "multiview" and r0.intrinsics == cams[0]
+    assert r0.candidates["multiview"]["precision_confidence"] == pytest.approx(0.85)
+    expected = 0.85 if corroborated else 0.85 * UNCORROBORATED_FACTOR
+    assert r0.confidence == pytest.approx(expected) and r0.candidates["multiview"]["confidence"] == pytest.approx(expected)
+    assert any(("multiview focal corroborated" if corroborated else "not corroborated") in n for n in r0.notes)
 
 
 def test_vanishing_points_confirm_a_low_confidence_multiview_focal(monkeypatch):
