@@ -178,7 +178,8 @@ def corroborated_confidence(precision: float, multiview: Intrinsics, vanishing: 
     multi-view model check (principal points at the centre vs estimated; both explain the tracks)
     gives the same focal length within the same tolerance. A corroborated estimate keeps its
     precision's confidence; any other keeps UNCORROBORATED_FACTOR of it, at most 0.9 x 0.6 = 0.54
-    (the share of such estimates within 5 % was about one half over both default suites)."""
+    (about one half of the uncorroborated estimates precise enough for 0.7 were within 5 % over the
+    default calibration suite; the corroborated ones all were, docs/calibration_reliability.md)."""
     tol = math.log1p(CORROBORATION_TOLERANCE)
     reasons = []
     if not checked:

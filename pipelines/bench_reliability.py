@@ -48,6 +48,8 @@ class ReliabilityReport:
         sel = [s for s in self.samples if s.confidence >= CONFIDENT]
         good = sum(1 for s in sel if s.e_f <= GOOD_EF)
         return {"n": len(sel), "good": good, "share": good / len(sel) if sel else float("nan"),
+                "share_lower_95": wilson_lower_bound(good, len(sel)),
+                "coverage": len(sel) / len(self.samples) if self.samples else float("nan"),
                 "target_share": 0.95, "met": bool(sel) and good / len(sel) >= 0.95,
                 "worst_e_f": max((s.e_f for s in sel), default=float("nan"))}
 
@@ -63,9 +65,23 @@ class ReliabilityReport:
                 lines.append(f"| {b['lo']:.1f}-{min(b['hi'], 1.0):.1f} | {b['n']} | {b['e_f_median']:.3f} | "
                              f"{b['e_f_max']:.3f} | {100 * b['share_good']:.0f} % |")
         lines += ["", (f"Confidence >= {CONFIDENT}: {c['good']} of {c['n']} images have e_f <= {GOOD_EF} "
-                       f"({100 * c['share']:.1f} %; target >= 95 %: {'met' if c['met'] else 'NOT met'}); "
-                       f"worst e_f {c['worst_e_f']:.3f}. {len(self.samples)} images in all.")]
+                       f"({100 * c['share']:.1f} %, 95 % lower bound {100 * c['share_lower_95']:.1f} %; target >= 95 %: "
+                       f"{'met' if c['met'] else 'NOT met'}); worst e_f {c['worst_e_f']:.3f}. "
+                       f"{len(self.samples)} images in all, {100 * c['coverage']:.1f} % of them at confidence >= "
+                       f"{CONFIDENT}.")]
         return "\n".join(lines)
+
+
+def wilson_lower_bound(successes: int, n: int, z: float = 1.959964) -> float:
+    """Lower end of the Wilson score interval (95 % two-sided by default) of a binomial share;
+    NaN for n = 0. With few confident images a share of 100 % bounds the true share only loosely."""
+    if n <= 0:
+        return float("nan")
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = p + z * z / (2 * n)
+    spread = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return float((centre - spread) / denom)
 
 
 def samples_from(path: Path) -> list[Sample]:
