@@ -105,6 +105,7 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
             "intrinsics": v.intrinsics.to_dict(),
             "intrinsics_source": v.source,
             "intrinsics_confidence": v.confidence,
+            "calibration_notes": list(getattr(v, "notes", []) or []),
             "cam_to_world": np.asarray(result.cam_to_world[n]).tolist(),
             "depth_resolution": [scene.intrinsics[n].width, scene.intrinsics[n].height],
             "valid_depth_fraction": float(np.mean(scene.masks[n])),
@@ -216,6 +217,9 @@ def report_markdown(rep: dict[str, Any]) -> str:
                      f"{100 * e['valid_depth_fraction']:.1f}% |")
     if rep.get("calibration_methods"):
         lines += [""] + [f"- {name}: {desc}" for name, desc in rep["calibration_methods"].items()]
+    noted = {name: e["calibration_notes"] for name, e in rep["images"].items() if e.get("calibration_notes")}
+    if noted:  # why each source and confidence (e.g. whether a multi-view focal was corroborated)
+        lines += ["", "Calibration notes:", ""] + [f"- {name}: {'; '.join(notes)}" for name, notes in noted.items()]
     if not gt.get("poses"):
         lines += ["", "![cameras](cameras.png)"]
     if rep["skipped"]:

@@ -102,6 +102,7 @@ class InputView:
     confidence: float = float("nan")
     depth: np.ndarray | None = None
     candidates: dict[str, Any] = field(default_factory=dict)  # every estimator's result (CalibrationResult)
+    notes: list[str] = field(default_factory=list)  # the calibration's notes (why this source, this confidence)
 
 
 @dataclass
@@ -367,6 +368,7 @@ def resolve_intrinsics(views: list[InputView], given: Mapping[str, Any] | None, 
             v.source = str(getattr(res, "source", opts.calib_method))
             v.confidence = float(getattr(res, "confidence", float("nan")))
             v.candidates = dict(getattr(res, "candidates", None) or {})
+            v.notes = [str(n) for n in (getattr(res, "notes", None) or [])]
     return [v for v in views if v.intrinsics is not None]
 
 

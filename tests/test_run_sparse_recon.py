@@ -233,6 +233,7 @@ def test_intrinsics_from_the_calibrate_chain(tmp_path, monkeypatch):
     class Result:
         def __init__(self, cam):
             self.intrinsics, self.source, self.confidence = cam, "stand-in", 0.7
+            self.notes = ["multiview focal not corroborated (a stand-in note)"]
 
     def fake_calibrate(images, method="auto", **kw):
         calls["method"] = method
@@ -247,6 +248,10 @@ def test_intrinsics_from_the_calibrate_chain(tmp_path, monkeypatch):
     assert {e["source"] for e in cams.values()} == {"stand-in"}
     rep = json.loads((out / "report.json").read_text())
     assert all(v["intrinsics_confidence"] == 0.7 for v in rep["images"].values())
+    # the calibration's notes say why (e.g. whether a multi-view focal was corroborated)
+    assert all(v["calibration_notes"] == ["multiview focal not corroborated (a stand-in note)"]
+               for v in rep["images"].values())
+    assert "Calibration notes:" in (out / "report.md").read_text()
     assert rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.3
 
 
