@@ -253,3 +253,22 @@ def test_learned_estimate_in_the_auto_chain(monkeypatch):
     assert (r1.source, r1.intrinsics) == ("dmcalib", learned[1])  # 0.6 > 0.3
     for r in (r0, r1):
         assert {"dmcalib", "multiview", "prior"} <= set(r.candidates)
+
+
+def test_confidence_on_castle_where_the_precision_alone_was_confidently_wrong(shared_datasets, tmp_path):
+    """Castle-P19, 5 views two apart, centred zoom, seed 4 (the default suite's setting): two
+    images' multi-view focal lengths are 12-13 % short at a precision worth 0.8; nothing
+    corroborates them, so they report < 0.7, while the corroborated images at >= 0.7 are within 5 %."""
+    from pipelines.bench_common import select_views
+    from pipelines.datasets import load_dataset, zoom_dataset
+
+    base = load_dataset("castle")
+    idx = select_views(len(base.views), 5, None, 4, 2)
+    ds = zoom_dataset(base, tmp_path / "zoomed", mode="centre", seed=4, views=idx, max_side=768)
+    results = calibrate([v.path for v in ds.views], max_side=768)
+    e_f = [abs(r.intrinsics.fx / v.intrinsics.fx - 1.0) for r, v in zip(results, ds.views)]
+    precision = [r.candidates.get("multiview", {}).get("precision_confidence", r.confidence) for r in results]
+    assert any(p >= 0.7 and e > 0.05 for p, e in zip(precision, e_f))  # what the precision alone claimed
+    assert all(r.confidence < 0.7 for r, e in zip(results, e_f) if e > 0.05)
+    confident = [e for r, e in zip(results, e_f) if r.confidence >= 0.7]
+    assert confident and max(confident) <= 0.05
