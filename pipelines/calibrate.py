@@ -1,6 +1,7 @@
 """`calibrate IMAGES_OR_DIR... [--method ...] [-o intrinsics.json]` - per-image intrinsics.
 
-Prints a table (image, fx, fy, cx, cy, HFoV, source, confidence) and writes JSON mapping each
+Prints a table (image, fx, fy, cx, cy, HFoV, source, confidence), with each image's notes below it (why
+that source and confidence), and writes JSON mapping each
 image's file name to its intrinsics object plus "source" and "confidence" - the format
 `run_sparse_recon` reads as SCENE_DIR/intrinsics.json or --intrinsics FILE.
 """
@@ -83,6 +84,9 @@ def format_table(results) -> str:
             f"| {r.image} | {c.fx:.2f} | {c.fy:.2f} | {c.cx:.2f} | {c.cy:.2f} | {c.hfov_deg:.2f} | "
             f"{r.source}{' (guess)' if r.is_guess else ''} | {r.confidence:.2f} |"
         )
+    noted = [r for r in results if r.notes]
+    if noted:  # why each source and confidence (e.g. whether a multi-view focal was corroborated)
+        rows += ["", "notes:"] + [f"- {r.image}: {'; '.join(r.notes)}" for r in noted]
     return "\n".join(rows)
 
 

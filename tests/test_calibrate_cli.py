@@ -35,4 +35,6 @@ def test_prior_for_a_blank_image(tmp_path, capsys):
 
     cv2.imwrite(str(tmp_path / "blank.png"), np.full((60, 80, 3), 128, np.uint8))
     assert main([str(tmp_path / "blank.png"), "-q"]) == 0
-    assert "prior (guess)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "prior (guess)" in out
+    assert "notes:" in out and "blank.png: " in out.split("notes:")[1]  # why no estimator answered
