@@ -325,31 +325,28 @@ def calibrate(
                 est = mv_estimates[k]
                 if est.intrinsics is not None:
                     conf = est.confidence
-                    if method == "auto" and vanishing_candidates:
-                        vp = run_vanishing(k)
-                        if vp is not None and vp.intrinsics is not None and vp.confidence >= 0.4:
-                            ratio = est.intrinsics.fx / vp.intrinsics.fx
-                            if max(ratio, 1 / ratio) > DISAGREEMENT_FACTOR:
-                                conf *= 0.5
-                                notes[k].append(
-                                    f"multiview focal {est.intrinsics.fx:.1f} px disagrees with the vanishing-point "
-                                    f"focal {vp.intrinsics.fx:.1f} px by {max(ratio, 1 / ratio):.2f}x; confidence halved"
-                                )
-                            elif max(ratio, 1 / ratio) <= AGREEMENT_FACTOR and conf < MIN_MULTIVIEW_CONFIDENCE:
-                                conf = MIN_MULTIVIEW_CONFIDENCE
-                                notes[k].append(
-                                    f"multiview focal confirmed by the vanishing points (within "
-                                    f"{100 * (max(ratio, 1 / ratio) - 1):.1f} %); confidence raised to {conf:.2f}"
-                                )
+                    vp = run_vanishing(k) if method == "auto" and vanishing_candidates else None
+                    if vp is not None and vp.intrinsics is not None and vp.confidence >= 0.4:
+                        ratio = est.intrinsics.fx / vp.intrinsics.fx
+                        if max(ratio, 1 / ratio) > DISAGREEMENT_FACTOR:
+                            conf *= 0.5
+                            notes[k].append(
+                                f"multiview focal {est.intrinsics.fx:.1f} px disagrees with the vanishing-point "
+                                f"focal {vp.intrinsics.fx:.1f} px by {max(ratio, 1 / ratio):.2f}x; confidence halved"
+                            )
+                        elif max(ratio, 1 / ratio) <= AGREEMENT_FACTOR and conf < MIN_MULTIVIEW_CONFIDENCE:
+                            conf = MIN_MULTIVIEW_CONFIDENCE
+                            notes[k].append(
+                                f"multiview focal confirmed by the vanishing points (within "
+                                f"{100 * (max(ratio, 1 / ratio) - 1):.1f} %); confidence raised to {conf:.2f}"
+                            )
                     reported = conf
                     if method == "auto":
-                        vp_est = run_vanishing(k) if vanishing_candidates else None
                         reported, why = corroborated_confidence(
-                            conf, est.intrinsics, None if vp_est is None else vp_est.intrinsics,
-                            0.0 if vp_est is None else vp_est.confidence,
+                            conf, est.intrinsics, None if vp is None else vp.intrinsics,
+                            0.0 if vp is None else vp.confidence,
                             est.extra.get("other_pp_model_focal_ratio"), vanishing_candidates)
-                        if why:
-                            notes[k].append(why)
+                        notes[k].append(why)
                     candidates[k]["multiview"] = dict(_candidate(est.intrinsics, reported, est.note),
                                                       precision_confidence=float(conf))
                     # the choice below goes by the precision (as the thresholds were set); the

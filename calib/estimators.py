@@ -103,12 +103,9 @@ def multiview_estimates(req: CalibrationRequest, mv: Any | None) -> list[Estimat
             out.append(None)
         elif mv is not None and mv.intrinsics[k] is not None:
             note = "principal point estimated" if mv.principal_point_estimated[k] else "principal point at the centre"
-            check = mv.stats.get("principal_point_check") or {}
-            ratios = check.get("centre_over_estimated_focal") or []
-            ratio = ratios[k] if k < len(ratios) else None
-            if ratio is not None and not check.get("kept_estimated", True):
-                ratio = 1.0 / ratio  # the centred model was kept: the estimated one is the other
             # the focal of the other principal-point model (centred vs estimated) over this one's
+            ratios = (mv.stats.get("principal_point_check") or {}).get("other_over_kept_focal") or []
+            ratio = ratios[k] if k < len(ratios) else None
             out.append(Estimate(mv.intrinsics[k], mv.confidence[k], note, {"other_pp_model_focal_ratio": ratio}))
         else:
             reason = "multi-view calibration failed" if mv is None else mv.unconstrained.get(k, "not constrained")

@@ -72,16 +72,14 @@ class ReliabilityReport:
         return "\n".join(lines)
 
 
-def wilson_lower_bound(successes: int, n: int, z: float = 1.959964) -> float:
-    """Lower end of the Wilson score interval (95 % two-sided by default) of a binomial share;
-    NaN for n = 0. With few confident images a share of 100 % bounds the true share only loosely."""
+def wilson_lower_bound(successes: int, n: int, confidence: float = 0.95) -> float:
+    """Lower end of the Wilson score interval (scipy.stats.binomtest, two-sided) of a binomial
+    share; NaN for n = 0. With few confident images a share of 100 % bounds the true share only loosely."""
     if n <= 0:
         return float("nan")
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = p + z * z / (2 * n)
-    spread = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return float((centre - spread) / denom)
+    from scipy.stats import binomtest
+
+    return float(binomtest(int(successes), int(n)).proportion_ci(confidence, method="wilson").low)
 
 
 def samples_from(path: Path) -> list[Sample]:

@@ -105,7 +105,7 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
             "intrinsics": v.intrinsics.to_dict(),
             "intrinsics_source": v.source,
             "intrinsics_confidence": v.confidence,
-            "calibration_notes": list(getattr(v, "notes", []) or []),
+            "calibration_notes": list(v.notes),
             "cam_to_world": np.asarray(result.cam_to_world[n]).tolist(),
             "depth_resolution": [scene.intrinsics[n].width, scene.intrinsics[n].height],
             "valid_depth_fraction": float(np.mean(scene.masks[n])),

@@ -159,7 +159,7 @@ def test_confidence_is_the_precision_only_when_corroborated(monkeypatch, vp_foca
 
     cams = [Intrinsics(1000.0, 1000.0, 330.0, 250.0, 640, 480), Intrinsics(1000.0, 1000.0, 310.0, 230.0, 640, 480)]
     check = None if other_pp_ratio is None else {"kept_estimated": True,
-                                                 "centre_over_estimated_focal": [other_pp_ratio, 1.0]}
+                                                 "other_over_kept_focal": [other_pp_ratio, 1.0]}
 
     def fake_multiview(inputs, options=None, known=None, initial=None):
         return MultiViewResult(intrinsics=list(cams), confidence=[0.85, 0.85], principal_point_estimated=[True, True],

@@ -52,9 +52,12 @@ def test_command_writes_json_and_markdown(tmp_path, capsys):
 
 
 def test_wilson_lower_bound_matches_the_closed_form():
+    from scipy.stats import norm
+
     from pipelines.bench_reliability import wilson_lower_bound
 
+    z = norm.ppf(0.975)
     # 20 of 20: (1 + z^2/2n - z sqrt(z^2/4n^2)) / (1 + z^2/n) = 1 / (1 + z^2/n) = 0.8389
-    assert wilson_lower_bound(20, 20) == pytest.approx(1 / (1 + 1.959964 ** 2 / 20), rel=1e-9)
+    assert wilson_lower_bound(20, 20) == pytest.approx(1 / (1 + z ** 2 / 20), rel=1e-9)
     assert wilson_lower_bound(95, 100) == pytest.approx(0.8883, abs=1e-4)  # the textbook value
     assert np.isnan(wilson_lower_bound(0, 0))

@@ -127,12 +127,14 @@ def check_principal_points_by_points(prep: Prepared, best: "Hypothesis", hyps: l
     margin = opt.pp_points_chi2_per_image * n_free * sigma2
     logger.debug("principal points by the tracks: estimated %.1f px^2, centre %.1f px^2 (margin %.1f)",
                  score_est, score_centre, margin)
-    both = best.rec.registered & alt.rec.registered
-    ratio = np.where(both, alt.rec.f / np.where(both, best.rec.f, 1.0), np.nan)
+    kept_estimated = bool(score_centre > score_est + margin)
+    kept, other = (best, alt) if kept_estimated else (alt, best)
+    both = kept.rec.registered & other.rec.registered
+    ratio = np.where(both, other.rec.f / np.where(both, kept.rec.f, 1.0), np.nan)
     check = {"tracks_cost_estimated_px2": score_est, "tracks_cost_centre_px2": score_centre, "margin_px2": margin,
-             "kept_estimated": score_centre > score_est + margin,
-             # per image: the centred model's focal over the estimated model's (None: not in both)
-             "centre_over_estimated_focal": [float(r) if np.isfinite(r) else None for r in ratio]}
+             "kept_estimated": kept_estimated,
+             # per image: the focal of the model not kept over the kept one's (None: not in both)
+             "other_over_kept_focal": [float(r) if np.isfinite(r) else None for r in ratio]}
     if not check["kept_estimated"]:
         logger.info("multi-view: the estimated principal points do not explain the tracks better than the "
                     "centre (%.1f vs %.1f px^2); they stay at the centre", score_est, score_centre)
