@@ -623,6 +623,15 @@ def _pnp_c2w(corr: Sequence[tuple[int, np.ndarray]], feats: Features, cam: Intri
 #: pairs of 37-97 inliers gave three wrong ones out of six (5.9-22.9 deg: false essential matrices
 #: fitted to repeated structure at 0.4 px)
 CHAIN_MIN_INLIERS = 100
+#: a weaker pair places a view only if its relative pose is found again from the matches at this
+#: looser Lowe ratio, within CHAIN_AGREEMENT_DEG in rotation and baseline direction (`_reproduced`).
+#: Measured on 41 verified pairs of 30-99 inliers (Herz-Jesu 3 views every 3rd and 5 consecutive,
+#: castle-P19 3 every 3rd and 5 every 2nd, both zooms, seeds 0-4, true K): the five pairs 10-45 deg
+#: wrong (planar twins, repeated windows) moved 5.5-49 deg when re-estimated; of the pairs that
+#: stayed within 1 deg, the worst was 6.7 deg off (castle) - no worse than pairs of >= 100 inliers
+#: on castle (up to 10.4 deg)
+CHAIN_CHECK_RATIO = 0.9
+CHAIN_AGREEMENT_DEG = 1.0
 #: neighbourhood (fraction of the image's long side) in which a pair's point borrows the depth
 #: of the model's points seen in the same view, to scale a pair placed by its relative pose
 PAIR_SCALE_RADIUS = 0.05
@@ -638,22 +647,28 @@ def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries,
     compared in view r with the depths of the model's points within PAIR_SCALE_RADIUS of them in
     the image (depth is locally smooth), median ratio; with no such neighbours, the ratio of the
     median depths in view r (a cruder guess, said so in the returned description). None when no
-    unregistered view has a verified pair of CHAIN_MIN_INLIERS (and `min_inliers`) inliers with a
-    registered one."""
+    unregistered view has a verified pair with a registered one of CHAIN_MIN_INLIERS inliers, or of
+    `min_inliers` whose relative pose `_reproduced` confirms (the strongest pair that qualifies)."""
     from scipy.spatial import cKDTree
 
-    best = None
+    options = []
     for (i, j), g in geometries.items():
-        if not g.ok or g.num_inliers < max(min_inliers, CHAIN_MIN_INLIERS):
+        if not g.ok or g.num_inliers < min_inliers:
             continue
         if i in reg and j in unregistered:
-            r, v = i, j
+            options.append((g.num_inliers, i, j, (i, j), g))
         elif j in reg and i in unregistered:
-            r, v = j, i
-        else:
-            continue
-        if best is None or g.num_inliers > best[2].num_inliers:
-            best = (r, v, g, (i, j))
+            options.append((g.num_inliers, j, i, (i, j), g))
+    best, check = None, ""
+    for _, r, v, key, g in sorted(options, key=lambda o: -o[0]):
+        if g.num_inliers >= CHAIN_MIN_INLIERS:
+            best = (r, v, g, key)
+            break
+        check = _reproduced(g, features[key[0]], features[key[1]], intrinsics[key[0]], intrinsics[key[1]],
+                            min_inliers)
+        if check:
+            best = (r, v, g, key)
+            break
     if best is None:
         return None
     r, v, g, (i, j) = best
@@ -690,9 +705,35 @@ def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries,
         s = float(np.median(z_model) / np.median(z_pair[ok]))
         how = (f"the relative pose of pair ({i}, {j}) ({g.num_inliers} inliers; no common track and no nearby "
                f"model points: baseline from the median depths, a guess)")
+    if check:
+        how = how[:-1] + f"; {check})"
     T = T_rel.copy()
     T[:3, 3] *= s
     return v, np.asarray(c2w[r]) @ T, how
+
+
+def _reproduced(g: TwoViewGeometry, f_i: Features, f_j: Features, cam_i: Intrinsics, cam_j: Intrinsics,
+                min_inliers: int) -> str:
+    """A weaker pair's relative pose is trusted for a chained placement only if it is found again
+    from a larger match set: the pair re-matched at Lowe ratio CHAIN_CHECK_RATIO (more matches,
+    more of them off the dominant plane) and re-verified must give the same rotation and baseline
+    direction within CHAIN_AGREEMENT_DEG. A planar twin or a fit to repeated structure flips to
+    another motion; a well-determined pose does not. Returns the description, "" when not."""
+    from calib.features import match_features
+    from recon.features import estimate_two_view
+
+    m = match_features(f_i, f_j, ratio=CHAIN_CHECK_RATIO)
+    h = estimate_two_view(f_i, f_j, cam_i, cam_j, m, min_inliers=min_inliers, min_tri_angle_deg=0.0)
+    if h.R is None or h.t is None or h.num_inliers < g.num_inliers:
+        return ""
+    rot = float(np.degrees(np.arccos(np.clip((np.trace(h.R @ g.R.T) - 1) / 2, -1, 1))))
+    tdir = float(np.degrees(np.arccos(np.clip(float(np.dot(h.t, g.t)), -1, 1))))
+    if max(rot, tdir) > CHAIN_AGREEMENT_DEG:
+        logger.info("pair not reproduced at ratio %.2f: %.2f deg rotation, %.2f deg baseline apart", CHAIN_CHECK_RATIO,
+                    rot, tdir)
+        return ""
+    return (f"reproduced from {h.num_inliers} inliers at ratio {CHAIN_CHECK_RATIO} within {rot:.2f} deg rotation, "
+            f"{tdir:.2f} deg baseline")
 
 
 def depth_from_pairs(

@@ -146,14 +146,18 @@ def test_depth_from_pairs_with_known_poses():
     assert mask[0].all() and conf[1].max() == 5
 
 
-def _chain_scene(overlap: bool, seed: int = 0):
+def _chain_scene(overlap: bool, seed: int = 0, descriptors: bool = False):
     """Three views of a slanted plane; pair (0, 1) and pair (1, 2) match DISJOINT point sets (no
-    track links view 2 to the model), interleaved in view 1 when `overlap`, else on the plane's two ends."""
+    track links view 2 to the model), interleaved in view 1 when `overlap`, else on the plane's two ends.
+    With `descriptors` every point has its own unit descriptor in every view (matching finds all of
+    them), else the descriptors are zero."""
     rng = np.random.default_rng(seed)
     n = 600
     x = rng.uniform(-2, 2, n)
     y = rng.uniform(-1.5, 1.5, n)
     X = np.column_stack([x, y, 5.5 + 0.3 * x])
+    desc = rng.normal(size=(n, 128)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
     cams, poses, feats = [], [], []
     for k in range(3):
         cam = Intrinsics(300.0 + 20 * k, 300.0 + 20 * k, 159.5, 119.5, 320, 240)
@@ -161,7 +165,8 @@ def _chain_scene(overlap: bool, seed: int = 0):
         uv = cam.project((X - T[:3, 3]) @ T[:3, :3]) + rng.normal(0, 0.2, (n, 2))
         cams.append(cam)
         poses.append(T)
-        feats.append(Features(uv, np.zeros((n, 128), np.float32), np.ones(n, np.float32), (320, 240)))
+        feats.append(Features(uv, desc if descriptors else np.zeros((n, 128), np.float32), np.ones(n, np.float32),
+                              (320, 240)))
     first = rng.random(n) < 0.5 if overlap else x < -0.8
     second = ~first if overlap else x > 0.8  # apart: a 1.6 m gap, ~90 px in view 1
     idx = np.arange(n)
@@ -224,3 +229,40 @@ def test_incremental_init_chains_only_by_a_strong_pair():
     g.num_inliers = len(g.matches)
     inc = refine.incremental_init(cams, feats, geos, local_ba=False)
     assert len(inc.registered) == 2 and not inc.placements
+
+
+def _weakened(geos, keep: int):
+    """The chain link that does not seed the model (pair (1, 2): the seed is the stronger pair)
+    cut to `keep` of its matches."""
+    g = geos[(1, 2)]
+    g.matches = g.matches[:keep]
+    g.num_inliers = g.num_matches = keep
+    return g
+
+
+def test_a_weak_pair_chains_a_view_when_its_relative_pose_is_reproduced():
+    """Below CHAIN_MIN_INLIERS a pair places a view only if re-matching at the looser ratio and
+    re-verifying gives the same relative pose (within CHAIN_AGREEMENT_DEG)."""
+    from recon import refine
+
+    cams, poses, feats, geos = _chain_scene(overlap=True, descriptors=True)
+    _weakened(geos, 60)
+    inc = refine.incremental_init(cams, feats, geos, local_ba=False)
+    assert inc.seed_pair == (0, 1) and inc.registered == [0, 1, 2]
+    assert "60 inliers" in inc.placements[2] and "reproduced from 600 inliers at ratio 0.9" in inc.placements[2]
+    assert pose_error_report([inc.cam_to_world[k] for k in range(3)], poses).max_rel_rot_deg < 0.3
+
+
+def test_a_weak_pair_whose_relative_pose_is_not_reproduced_chains_nothing():
+    """A weak pair's relative pose 3 deg off what its re-matched, re-verified matches give (a twin
+    motion, a fit to repeated structure) places nothing."""
+    from scipy.spatial.transform import Rotation
+
+    from recon import refine
+
+    cams, poses, feats, geos = _chain_scene(overlap=True, descriptors=True)
+    g = _weakened(geos, 60)
+    g.R = Rotation.from_euler("y", 3.0, degrees=True).as_matrix() @ g.R
+    inc = refine.incremental_init(cams, feats, geos, local_ba=False)
+    assert inc.registered == [0, 1] and not inc.placements
+    assert "shares no triangulated track" in inc.reasons[2]
