@@ -630,6 +630,8 @@ CHAIN_MIN_INLIERS = 100
 #: wrong (planar twins, repeated windows) moved 5.5-49 deg when re-estimated; of the pairs that
 #: stayed within 1 deg, the worst was 6.7 deg off (castle) - no worse than pairs of >= 100 inliers
 #: on castle (up to 10.4 deg)
+#: (a check against the pipeline's default ratio, StereoOptions.ratio = 0.8: pairs matched at 0.9
+#: or looser are re-verified on about the same matches, which only catches RANSAC's instability)
 CHAIN_CHECK_RATIO = 0.9
 CHAIN_AGREEMENT_DEG = 1.0
 #: neighbourhood (fraction of the image's long side) in which a pair's point borrows the depth
