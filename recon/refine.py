@@ -658,11 +658,11 @@ def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries,
         if not g.ok or g.num_inliers < min_inliers:
             continue
         if i in reg and j in unregistered:
-            options.append((g.num_inliers, i, j, (i, j), g))
+            options.append((i, j, (i, j), g))
         elif j in reg and i in unregistered:
-            options.append((g.num_inliers, j, i, (i, j), g))
+            options.append((j, i, (i, j), g))
     best, check = None, ""
-    for _, r, v, key, g in sorted(options, key=lambda o: -o[0]):
+    for r, v, key, g in sorted(options, key=lambda o: -o[3].num_inliers):
         if g.num_inliers >= CHAIN_MIN_INLIERS:
             best = (r, v, g, key)
             break
@@ -723,12 +723,13 @@ def _reproduced(g: TwoViewGeometry, f_i: Features, f_j: Features, cam_i: Intrins
     another motion; a well-determined pose does not. Returns the description, "" when not."""
     from calib.features import match_features
     from recon.features import estimate_two_view
+    from recon.metrics import rotation_angle_deg
 
     m = match_features(f_i, f_j, ratio=CHAIN_CHECK_RATIO)
     h = estimate_two_view(f_i, f_j, cam_i, cam_j, m, min_inliers=min_inliers, min_tri_angle_deg=0.0)
     if h.R is None or h.t is None or h.num_inliers < g.num_inliers:
         return ""
-    rot = float(np.degrees(np.arccos(np.clip((np.trace(h.R @ g.R.T) - 1) / 2, -1, 1))))
+    rot = float(rotation_angle_deg(h.R @ g.R.T))
     tdir = float(np.degrees(np.arccos(np.clip(float(np.dot(h.t, g.t)), -1, 1))))
     if max(rot, tdir) > CHAIN_AGREEMENT_DEG:
         logger.info("pair not reproduced at ratio %.2f: %.2f deg rotation, %.2f deg baseline apart", CHAIN_CHECK_RATIO,
