@@ -886,13 +886,31 @@ def _cue_record(views: list[InputView], idx: Sequence[int]) -> dict[str, dict[st
                             "confidence": views[k].confidence} for k in idx}
 
 
+def _discredited_with_replaced(views: list[InputView], recon_idx: list[int], check) -> list[int]:
+    """Views whose multi-view cue falls with the replaced ones: calib's multi-view estimate is one
+    joint bundle adjustment of the views that share tracks, so when the self-calibrated comparison
+    rejects it on the views it could test, the estimate is rejected as a whole, and a view it
+    could not test (the self-calibrating SfM did not register it) keeps no more support than a
+    guess. Views whose cue came from an independent estimator (vanishing points, EXIF, a given
+    file) keep it."""
+    def joint(k: int) -> bool:
+        return views[k].source.split("+")[0] == "multiview"
+
+    if not any(joint(k) for k in check.intrinsics):
+        return []
+    return [k for k in recon_idx if k not in check.intrinsics and joint(k)]
+
+
 def _rebuilt_with_self_calibration(views: list[InputView], recon_idx: list[int], ref: Refinement, opts: ReconOptions,
                                    skipped: dict[str, str], timings: dict[str, float]) -> Reconstruction:
     """The reconstruction again, from the pairs on, with the self-calibrated intrinsics in place of
     the cue of the views both reconstructions registered (the pairs' verification and dense stereo
-    used the cue); the other views keep theirs, held. The report keeps the cue,
+    used the cue); the other views keep theirs, held - except those whose multi-view cue falls with
+    the replaced ones (`_discredited_with_replaced`), which become guesses. The report keeps the cue,
     the first pass's model selection and the comparison that replaced it."""
     from dataclasses import replace
+
+    from calib.prior import prior_intrinsics
 
     check = ref.self_calibration
     names = {k: views[k].name for k in recon_idx}
@@ -901,14 +919,26 @@ def _rebuilt_with_self_calibration(views: list[InputView], recon_idx: list[int],
     logger.warning("the self-calibrated reconstruction explains the tracks clearly better than the intrinsic cue "
                    "(statistic %.1f > %.1f): reconstructing again with its intrinsics", check.statistic,
                    check.threshold)
+    discredited = _discredited_with_replaced(views, recon_idx, check)
+    if discredited:
+        logger.warning("%s: the multi-view estimate these views shared with the replaced ones is rejected with "
+                       "them; using the field-of-view prior (a guess, refined)",
+                       ", ".join(views[k].name for k in discredited))
     for k, cam in check.intrinsics.items():
         h, w = views[k].rgb.shape[:2]
         views[k].intrinsics = cam.resized_to(w, h)
         views[k].source = "self-calibration"
+    for k in discredited:
+        h, w = views[k].rgb.shape[:2]
+        views[k].intrinsics = prior_intrinsics(w, h)
+        views[k].source = "prior"
     again = reconstruct_views(views, replace(opts, self_calibration=False, select_intrinsics=False), dict(skipped))
     report = dict(first_selection)
+    replaced_names = ", ".join(views[k].name for k in sorted(check.intrinsics))
     report["decisions"] = {**(first_selection.get("decisions") or {}),
-                           **{views[k].name: "replaced (self-calibration)" for k in check.intrinsics}}
+                           **{views[k].name: "replaced (self-calibration)" for k in check.intrinsics},
+                           **{views[k].name: f"guessed (the multi-view estimate it shared with {replaced_names} was "
+                                             "replaced; field-of-view prior, refined)" for k in discredited}}
     report["self_calibration"] = check.to_json(names)
     report["first_pass_decisions"] = first_selection.get("decisions")
     if again.refine is not None:

@@ -197,3 +197,20 @@ def test_given_intrinsics_are_held_in_the_alternative(monkeypatch):
     assert check.replaced and check.df == 2 and sorted(check.intrinsics) == [1, 2]
     assert check.focal_ratio[0] == pytest.approx(1.0) and check.focal_ratio[3] == pytest.approx(1.0)
     assert check.intrinsics[1].fx == pytest.approx(cams[1].fx, rel=0.01)  # anchored by the given views
+
+
+def test_a_multiview_cue_falls_with_the_replaced_views_of_the_same_estimate():
+    """calib's multi-view estimate is one joint adjustment: when the comparison replaces it on the
+    views it could test, a view it could not test (the self-calibrating SfM missed it) is left
+    with a guess; a view whose cue came from another estimator keeps it."""
+    from recon.pipeline import InputView, _discredited_with_replaced
+
+    rgb = np.zeros((240, 320, 3), np.float32)
+    cam = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
+    views = [InputView(f"v{k}", None, rgb, cam, source) for k, source in
+             enumerate(["multiview", "multiview+refined", "multiview", "vanishing", "given (file)"])]
+    check = sc.SelfCalibrationCheck("replaced", intrinsics={0: cam, 2: cam})
+    assert _discredited_with_replaced(views, [0, 1, 2, 3, 4], check) == [1]
+    assert _discredited_with_replaced(views, [0, 2, 3, 4], check) == []  # v1 not reconstructed
+    only_vanishing = sc.SelfCalibrationCheck("replaced", intrinsics={3: cam})
+    assert _discredited_with_replaced(views, [0, 1, 2, 3, 4], only_vanishing) == []
