@@ -537,6 +537,7 @@ def incremental_init(
     reg = {a, b}
     reasons: dict[int, str] = {}
     placements: dict[int, str] = {}
+    memo: dict = {}  # outcomes of the chain checks, kept across the rounds
     while True:
         sub = _restrict(tracks, reg)
         kept, pts = triangulate_tracks(sub, features, intrinsics, [T if T is not None else np.eye(4) for T in c2w],
@@ -566,11 +567,11 @@ def incremental_init(
             # (not for guessed intrinsics as they are: the pair's essential matrix used the guess, so
             # its rotation is as wrong as the guess, and nothing else constrains that view ...)
             placed = _place_by_pair(allowed - reg - guess, reg - guess, c2w, geometries, features, intrinsics,
-                                    kept, pts, min_pnp_inliers)
+                                    kept, pts, min_pnp_inliers, memo=memo)
             if placed is None and (allowed & guess) - reg:
                 # ... unless the guess's focal is re-estimated from the pair (_place_guessed_by_pair)
                 found = _place_guessed_by_pair((allowed & guess) - reg, reg - guess, c2w, geometries, features,
-                                               intrinsics, kept, pts, min_pnp_inliers)
+                                               intrinsics, kept, pts, min_pnp_inliers, memo=memo)
                 if found is not None:
                     placed = found[:3]
                     intrinsics[found[0]] = found[3]
@@ -647,7 +648,7 @@ PAIR_SCALE_RADIUS = 0.05
 
 
 def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries, features, intrinsics,
-                   kept: Sequence[np.ndarray], pts: np.ndarray, min_inliers: int
+                   kept: Sequence[np.ndarray], pts: np.ndarray, min_inliers: int, memo: dict | None = None
                    ) -> tuple[int, np.ndarray, str] | None:
     """Camera-to-world pose of the unregistered view with the strongest verified pair to a
     registered view r, from that pair's relative pose (rotation and baseline direction are exact
@@ -657,7 +658,10 @@ def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries,
     the image (depth is locally smooth), median ratio; with no such neighbours, the ratio of the
     median depths in view r (a cruder guess, said so in the returned description). None when no
     unregistered view has a verified pair with a registered one of CHAIN_MIN_INLIERS inliers, or of
-    `min_inliers` whose relative pose `_reproduced` confirms (the strongest pair that qualifies)."""
+    `min_inliers` whose relative pose `_reproduced` confirms (the strongest pair that qualifies).
+    `memo` keeps the checks' outcomes across the registration's rounds (the calibrated views'
+    intrinsics do not change, so neither do they)."""
+    memo = {} if memo is None else memo
 
     options = []
     for (i, j), g in geometries.items():
@@ -672,8 +676,10 @@ def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries,
         if g.num_inliers >= CHAIN_MIN_INLIERS:
             best = (r, v, g, key)
             break
-        check = _reproduced(g, features[key[0]], features[key[1]], intrinsics[key[0]], intrinsics[key[1]],
-                            min_inliers)
+        if ("reproduced", key) not in memo:
+            memo[("reproduced", key)] = _reproduced(g, features[key[0]], features[key[1]], intrinsics[key[0]],
+                                                    intrinsics[key[1]], min_inliers)
+        check = memo[("reproduced", key)]
         if check:
             best = (r, v, g, key)
             break
@@ -816,25 +822,31 @@ def _partner_calibrated(f_r: Features, f_v: Features, cam_r: Intrinsics, cam_v: 
 
 
 def _place_guessed_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries, features, intrinsics,
-                           kept: Sequence[np.ndarray], pts: np.ndarray, min_inliers: int, max_error_px: float = 1.5
-                           ) -> tuple[int, np.ndarray, str, Intrinsics] | None:
+                           kept: Sequence[np.ndarray], pts: np.ndarray, min_inliers: int, max_error_px: float = 1.5,
+                           memo: dict | None = None) -> tuple[int, np.ndarray, str, Intrinsics] | None:
     """`_place_by_pair` for views whose intrinsics are only a guess: the pair's relative pose with
     the guess is as wrong as the guess, so each pair with a registered, calibrated view r is
     re-verified with v's focal length estimated from the pair (`_partner_calibrated`; the pairs
     of `geometries`, verified or not: a pair the guess failed may pass with the focal); the
     strongest that qualifies (and, below CHAIN_MIN_INLIERS, is `_reproduced`) places v.
-    -> (v, pose, description, v's new intrinsics) or None."""
+    -> (v, pose, description, v's new intrinsics) or None. `memo` as in `_place_by_pair` (an
+    unregistered view's guess does not change either)."""
+    memo = {} if memo is None else memo
     options = []
     for v in sorted(unregistered):
         for r in sorted(r for r in reg if (min(r, v), max(r, v)) in geometries):
-            found = _partner_calibrated(features[r], features[v], intrinsics[r], intrinsics[v], min_inliers,
-                                        max_error_px)
-            if found is not None:
-                options.append((r, v, *found))
+            if ("partner", r, v) not in memo:
+                memo[("partner", r, v)] = _partner_calibrated(features[r], features[v], intrinsics[r], intrinsics[v],
+                                                              min_inliers, max_error_px)
+            if memo[("partner", r, v)] is not None:
+                options.append((r, v, *memo[("partner", r, v)]))
     for r, v, g, cam, focal_note in sorted(options, key=lambda o: -o[2].num_inliers):
         notes = [focal_note]
         if g.num_inliers < CHAIN_MIN_INLIERS:
-            check = _reproduced(g, features[r], features[v], intrinsics[r], cam, min_inliers)
+            if ("partner reproduced", r, v) not in memo:
+                memo[("partner reproduced", r, v)] = _reproduced(g, features[r], features[v], intrinsics[r], cam,
+                                                                 min_inliers)
+            check = memo[("partner reproduced", r, v)]
             if not check:
                 continue
             notes.append(check)
