@@ -133,67 +133,6 @@ def essential_costs(Fs: np.ndarray, K1s: np.ndarray, K2s: np.ndarray) -> np.ndar
     return (s[:, 0] - s[:, 1]) / np.maximum(s[:, 0] + s[:, 1], 1e-300)
 
 
-@dataclass
-class PartnerFocal:
-    """Focal length of view 2 from F and a calibrated view 1 (`focal_from_calibrated_partner`).
-    focal_px: the minimiser of the essential cost; log_sd: bootstrap standard deviation of
-    log(focal) over the F inliers (0.05 ~ 5 %); cost: the essential cost at the minimum."""
-
-    focal_px: float
-    log_sd: float
-    cost: float
-
-
-def _partner_focal(F: np.ndarray, K1: np.ndarray, pp2: tuple[float, float], grid: np.ndarray) -> tuple[float, float]:
-    """Minimiser of essential_cost(F, K1, K2(f)) over the focal lengths `grid` (px), refined
-    between the grid's neighbours -> (f, cost)."""
-    K2 = np.repeat(np.eye(3)[None], len(grid), axis=0)
-    K2[:, 0, 0] = K2[:, 1, 1] = grid
-    K2[:, 0, 2], K2[:, 1, 2] = pp2
-    costs = essential_costs(np.repeat(F[None], len(grid), 0), np.repeat(K1[None], len(grid), 0), K2)
-    k = int(np.argmin(costs))
-    if 0 < k < len(grid) - 1:  # polish between the neighbouring grid points
-        from scipy.optimize import minimize_scalar
-
-        def cost(f: float) -> float:
-            return essential_cost(F, K1, np.array([[f, 0, pp2[0]], [0, f, pp2[1]], [0, 0, 1.0]]))
-
-        best = minimize_scalar(cost, bounds=(grid[k - 1], grid[k + 1]), method="bounded",
-                               options={"xatol": 1e-6 * grid[k]})
-        if best.fun <= costs[k]:
-            return float(best.x), float(best.fun)
-    return float(grid[k]), float(costs[k])
-
-
-def focal_from_calibrated_partner(
-    x1: np.ndarray, x2: np.ndarray, F: np.ndarray, K1: np.ndarray, pp2: tuple[float, float],
-    focal_range_px: tuple[float, float], n_bootstrap: int = 40, seed: int = 0,
-) -> PartnerFocal:
-    """View 2's focal length when view 1 is calibrated (K1) and view 2's principal point is
-    assumed (pp2, px): E = K2(f)^T F K1 must have two equal singular values, and with K1 known
-    that fixes the one unknown f (F's 7 degrees of freedom minus the essential matrix's 5 leave
-    two constraints on K2: a focal, not a principal point as well). f minimises the Mendonca-
-    Cipolla cost on a log grid over `focal_range_px`; its uncertainty is the spread of the
-    minimiser over F refitted (8-point) to bootstrap resamples of the inlier matches x1 <-> x2
-    (x2^T F x1 = 0, pixels). A flat cost (e.g. a degenerate motion) shows as a large log_sd."""
-    import cv2
-
-    lo, hi = focal_range_px
-    grid = np.exp(np.linspace(math.log(lo), math.log(hi), 800))
-    K1 = np.asarray(K1, dtype=np.float64)
-    f, cost = _partner_focal(np.asarray(F, dtype=np.float64), K1, pp2, grid)
-    rng = np.random.default_rng(seed)
-    boot = []
-    n = len(x1)
-    for _ in range(n_bootstrap if n >= 8 else 0):
-        pick = rng.integers(0, n, n)
-        Fb, _ = cv2.findFundamentalMat(x1[pick], x2[pick], cv2.FM_8POINT)
-        if Fb is not None and Fb.shape == (3, 3):
-            boot.append(math.log(_partner_focal(Fb, K1, pp2, grid)[0]))
-    log_sd = float(np.std(boot)) if len(boot) >= 2 else float("inf")
-    return PartnerFocal(f, log_sd, cost)
-
-
 def verify_pair(
     i: int,
     j: int,

@@ -585,12 +585,6 @@ def incremental_registration(pm, work, group: list[int], align_cams, skipped: di
         if k not in inc.registered:
             skipped.setdefault(work[k].name, f"not registered: {inc.reasons.get(k, 'no usable 2D-3D matches')}")
     reg = inc.registered
-    # guessed intrinsics as the registration refined them (a focal re-estimated from the pair that
-    # placed the view, the local adjustments): the bundle adjustment starts from there
-    for k in guessed:
-        if inc.intrinsics is not None and k in reg and inc.intrinsics[k] != work[k].intrinsics:
-            work[k].intrinsics = inc.intrinsics[k]
-            align_cams[k] = inc.intrinsics[k].resized_to(align_cams[k].width, align_cams[k].height)
     c2w = {k: inc.cam_to_world[k] for k in reg}
     pairs = [p for p in pm.pairs if p.i in c2w and p.j in c2w]
     metric = bool(pairs) and all(p.metric for p in pairs)

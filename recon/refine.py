@@ -564,17 +564,10 @@ def incremental_init(
         if not candidates or len(candidates[0][1]) < max(6, min_pnp_inliers):
             # A chain of pairs without common tracks (wide baselines: a-b and b-c verified, a-c
             # not): place the best-linked view by its pair's relative pose instead of PnP.
-            # (not for guessed intrinsics as they are: the pair's essential matrix used the guess, so
-            # its rotation is as wrong as the guess, and nothing else constrains that view ...)
+            # (not for guessed intrinsics: the pair's essential matrix used the guess, so its
+            # rotation is as wrong as the guess, and nothing else constrains that view)
             placed = _place_by_pair(allowed - reg - guess, reg - guess, c2w, geometries, features, intrinsics,
                                     kept, pts, min_pnp_inliers, memo=memo)
-            if placed is None and (allowed & guess) - reg:
-                # ... unless the guess's focal is re-estimated from the pair (_place_guessed_by_pair)
-                found = _place_guessed_by_pair((allowed & guess) - reg, reg - guess, c2w, geometries, features,
-                                               intrinsics, kept, pts, min_pnp_inliers, memo=memo)
-                if found is not None:
-                    placed = found[:3]
-                    intrinsics[found[0]] = found[3]
             if placed is None:
                 for v in allowed - reg:
                     n_corr = len(lookup.get(v, ()))
@@ -659,8 +652,10 @@ def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries,
     median depths in view r (a cruder guess, said so in the returned description). None when no
     unregistered view has a verified pair with a registered one of CHAIN_MIN_INLIERS inliers, or of
     `min_inliers` whose relative pose `_reproduced` confirms (the strongest pair that qualifies).
-    `memo` keeps the checks' outcomes across the registration's rounds (the calibrated views'
-    intrinsics do not change, so neither do they)."""
+    `memo` keeps the checks' outcomes across the registration's rounds (they depend only on the
+    calibrated views' intrinsics, which do not change)."""
+    from scipy.spatial import cKDTree
+
     memo = {} if memo is None else memo
 
     options = []
@@ -685,24 +680,7 @@ def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries,
             break
     if best is None:
         return None
-    r, v, g, key = best
-    placed = _pose_from_pair(r, g, key, c2w, features, intrinsics, kept, pts)
-    if placed is None:
-        return None
-    T, how = placed
-    if check:
-        how = how[:-1] + f"; {check})"
-    return v, T, how
-
-
-def _pose_from_pair(r: int, g: TwoViewGeometry, key: tuple[int, int], c2w: list, features, intrinsics,
-                    kept: Sequence[np.ndarray], pts: np.ndarray) -> tuple[np.ndarray, str] | None:
-    """Camera-to-world pose of the other view of pair `key` = (i, j) (geometry `g`, X_j = R X_i + t)
-    from registered view r and the pair's relative pose, scaled as `_place_by_pair` says ->
-    (pose, description in parentheses) or None when too few depths compare."""
-    from scipy.spatial import cKDTree
-
-    i, j = key
+    r, v, g, (i, j) = best
     # pose of v in r's frame at unit baseline (TwoViewGeometry: X_j = R X_i + t)
     T_rel = g.cam2_to_cam1 if i == r else np.vstack([np.column_stack([g.R, g.t]), [0, 0, 0, 1]])
     kp_i = features[i].keypoints[g.matches[:, 0]].astype(np.float64)
@@ -736,9 +714,11 @@ def _pose_from_pair(r: int, g: TwoViewGeometry, key: tuple[int, int], c2w: list,
         s = float(np.median(z_model) / np.median(z_pair[ok]))
         how = (f"the relative pose of pair ({i}, {j}) ({g.num_inliers} inliers; no common track and no nearby "
                f"model points: baseline from the median depths, a guess)")
+    if check:
+        how = how[:-1] + f"; {check})"
     T = T_rel.copy()
     T[:3, 3] *= s
-    return np.asarray(c2w[r]) @ T, how
+    return v, np.asarray(c2w[r]) @ T, how
 
 
 def _reproduced(g: TwoViewGeometry, f_i: Features, f_j: Features, cam_i: Intrinsics, cam_j: Intrinsics,
@@ -764,99 +744,6 @@ def _reproduced(g: TwoViewGeometry, f_i: Features, f_j: Features, cam_i: Intrins
         return ""
     return (f"reproduced from {h.num_inliers} inliers at ratio {CHAIN_CHECK_RATIO} within {rot:.2f} deg rotation, "
             f"{tdir:.2f} deg baseline")
-
-
-#: a view whose intrinsics are only a guess (the field-of-view prior) is placed by a pair only
-#: with its focal length re-estimated from that pair and a calibrated partner
-#: (calib.twoview.focal_from_calibrated_partner, principal point kept at the guess's): the
-#: bootstrap spread of that focal must be within PARTNER_FOCAL_MAX_LOG_SD (5 %, the calibration
-#: target's e_f), and the essential matrix at that focal must explain PARTNER_MIN_INLIER_SHARE of
-#: the fundamental matrix's inliers (F has two more degrees of freedom; when no focal makes the
-#: pair a calibrated motion - a wrong F, a wrong partner K - E loses correspondences). Measured
-#: with the true partner K on every pair direction of Herz-Jesu 3 views every 3rd (centred seed 4,
-#: random seeds 0 and 3) and 5 consecutive (random seed 1), castle-P19 3 every 3rd (both zooms,
-#: seed 0) and 5 every 2nd (centred seed 3, random seed 4): of the 46 within 5 % spread, the 42
-#: that kept >= 95 % of F's inliers gave rotations within 3.8 deg (39 within 2.5 deg); the four
-#: that lost more were 4.0, 14 and 68 deg off, and one 0.4 deg
-PARTNER_FOCAL_MAX_LOG_SD = 0.05
-PARTNER_MIN_INLIER_SHARE = 0.95
-#: the pipeline's matching ratio (recon.pointmaps.StereoOptions.ratio), for re-matching a pair
-#: whose verified geometry used the guessed intrinsics
-PAIR_MATCH_RATIO = 0.8
-
-
-def _partner_calibrated(f_r: Features, f_v: Features, cam_r: Intrinsics, cam_v: Intrinsics, min_inliers: int,
-                        max_error_px: float) -> tuple[TwoViewGeometry, Intrinsics, str] | None:
-    """Pair (r, v) re-verified with v's focal length from the pair itself (r calibrated, v a guess)
-    -> (geometry with r as view 1, v's intrinsics with that focal, description) or None when the
-    focal is not determined or the calibrated motion does not explain the pair (see
-    PARTNER_FOCAL_MAX_LOG_SD)."""
-    from calib.features import match_features
-    from calib.twoview import estimate_fundamental, focal_from_calibrated_partner
-    from recon.features import estimate_two_view
-
-    m = match_features(f_r, f_v, ratio=PAIR_MATCH_RATIO)
-    if len(m) < min_inliers:
-        return None
-    x_r = f_r.keypoints[m[:, 0]].astype(np.float64)
-    x_v = f_v.keypoints[m[:, 1]].astype(np.float64)
-    F, inl = estimate_fundamental(x_r, x_v, max_error_px)
-    n_f = int(inl.sum())
-    if F is None or n_f < min_inliers:
-        return None
-    lo, hi = cam_v.fx / 8.0, cam_v.fx * 8.0
-    pf = focal_from_calibrated_partner(x_r[inl], x_v[inl], F, cam_r.K, (cam_v.cx, cam_v.cy), (lo, hi))
-    if not (pf.log_sd <= PARTNER_FOCAL_MAX_LOG_SD and lo * 1.01 < pf.focal_px < hi / 1.01):
-        logger.info("focal from the pair with a calibrated view not determined (%.0f px, bootstrap sd %.1f %%)",
-                    pf.focal_px, 100 * pf.log_sd)
-        return None
-    scale = pf.focal_px / cam_v.fx
-    cam = Intrinsics(pf.focal_px, cam_v.fy * scale, cam_v.cx, cam_v.cy, cam_v.width, cam_v.height)
-    g = estimate_two_view(f_r, f_v, cam_r, cam, m, max_error_px=max_error_px, min_inliers=min_inliers)
-    if not g.ok or g.num_inliers < PARTNER_MIN_INLIER_SHARE * n_f:
-        logger.info("pair with a calibrated view: the motion at focal %.0f px explains %d of F's %d inliers",
-                    pf.focal_px, g.num_inliers, n_f)
-        return None
-    return g, cam, (f"focal {pf.focal_px:.0f} px from this pair (bootstrap sd {100 * pf.log_sd:.1f} %, "
-                    f"{g.num_inliers} of the fundamental matrix's {n_f} inliers kept)")
-
-
-def _place_guessed_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries, features, intrinsics,
-                           kept: Sequence[np.ndarray], pts: np.ndarray, min_inliers: int, max_error_px: float = 1.5,
-                           memo: dict | None = None) -> tuple[int, np.ndarray, str, Intrinsics] | None:
-    """`_place_by_pair` for views whose intrinsics are only a guess: the pair's relative pose with
-    the guess is as wrong as the guess, so each pair with a registered, calibrated view r is
-    re-verified with v's focal length estimated from the pair (`_partner_calibrated`; the pairs
-    of `geometries`, verified or not: a pair the guess failed may pass with the focal); the
-    strongest that qualifies (and, below CHAIN_MIN_INLIERS, is `_reproduced`) places v.
-    -> (v, pose, description, v's new intrinsics) or None. `memo` as in `_place_by_pair` (an
-    unregistered view's guess does not change either)."""
-    memo = {} if memo is None else memo
-    options = []
-    for v in sorted(unregistered):
-        for r in sorted(r for r in reg if (min(r, v), max(r, v)) in geometries):
-            if ("partner", r, v) not in memo:
-                memo[("partner", r, v)] = _partner_calibrated(features[r], features[v], intrinsics[r], intrinsics[v],
-                                                              min_inliers, max_error_px)
-            if memo[("partner", r, v)] is not None:
-                options.append((r, v, *memo[("partner", r, v)]))
-    for r, v, g, cam, focal_note in sorted(options, key=lambda o: -o[2].num_inliers):
-        notes = [focal_note]
-        if g.num_inliers < CHAIN_MIN_INLIERS:
-            if ("partner reproduced", r, v) not in memo:
-                memo[("partner reproduced", r, v)] = _reproduced(g, features[r], features[v], intrinsics[r], cam,
-                                                                 min_inliers)
-            check = memo[("partner reproduced", r, v)]
-            if not check:
-                continue
-            notes.append(check)
-        cams = list(intrinsics)
-        cams[v] = cam
-        placed = _pose_from_pair(r, g, (r, v), c2w, features, cams, kept, pts)
-        if placed is not None:
-            T, how = placed
-            return v, T, how[:-1] + "; " + "; ".join(notes) + ")", cam
-    return None
 
 
 def depth_from_pairs(

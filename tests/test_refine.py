@@ -146,16 +146,16 @@ def test_depth_from_pairs_with_known_poses():
     assert mask[0].all() and conf[1].max() == 5
 
 
-def _chain_scene(overlap: bool, seed: int = 0, descriptors: bool = False, relief: float = 0.0):
+def _chain_scene(overlap: bool, seed: int = 0, descriptors: bool = False):
     """Three views of a slanted plane; pair (0, 1) and pair (1, 2) match DISJOINT point sets (no
     track links view 2 to the model), interleaved in view 1 when `overlap`, else on the plane's two ends.
     With `descriptors` every point has its own unit descriptor in every view (matching finds all of
-    them), else the descriptors are zero. `relief` (m) spreads the points off the plane in depth."""
+    them), else the descriptors are zero."""
     rng = np.random.default_rng(seed)
     n = 600
     x = rng.uniform(-2, 2, n)
     y = rng.uniform(-1.5, 1.5, n)
-    X = np.column_stack([x, y, 5.5 + 0.3 * x + relief * rng.uniform(-1, 1, n)])
+    X = np.column_stack([x, y, 5.5 + 0.3 * x])
     desc = rng.normal(size=(n, 128)).astype(np.float32)
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
     cams, poses, feats = [], [], []
@@ -209,32 +209,13 @@ def test_incremental_init_says_when_a_chained_baseline_is_a_guess():
 
 def test_incremental_init_does_not_chain_a_view_whose_intrinsics_are_guessed():
     """A guessed focal length makes the pair's relative rotation as wrong as the guess, and with no
-    common track nothing else would constrain that view. Its focal cannot be found from the pair
-    either when the pair sees a plane (F is not determined): it stays unregistered, with the reason."""
+    common track nothing else would constrain that view: it stays unregistered, with the reason."""
     from recon.refine import incremental_init
 
-    cams, poses, feats, geos = _chain_scene(overlap=True, descriptors=True)
-    cams[2] = Intrinsics(0.7 * cams[2].fx, 0.7 * cams[2].fy, cams[2].cx, cams[2].cy, 320, 240)
+    cams, poses, feats, geos = _chain_scene(overlap=True)
     inc = incremental_init(cams, feats, geos, local_ba=False, guessed=[2])
     assert inc.seed_pair == (0, 1) and inc.registered == [0, 1]
     assert "shares no triangulated track" in inc.reasons[2] and not inc.placements
-
-
-def test_a_guessed_view_is_chained_with_its_focal_from_the_pair():
-    """With relief in the scene, the pair with a calibrated view fixes the guessed view's focal
-    length (the principal point kept): the view is placed by the pair re-verified at that focal,
-    and the registration returns the focal, within 1 % of the truth (guessed 30 % short)."""
-    from recon.refine import incremental_init
-
-    cams, poses, feats, geos = _chain_scene(overlap=True, descriptors=True, relief=1.0)
-    true_f = cams[2].fx
-    cams[2] = Intrinsics(0.7 * true_f, 0.7 * true_f, cams[2].cx, cams[2].cy, 320, 240)
-    inc = incremental_init(cams, feats, geos, local_ba=False, guessed=[2])
-    assert inc.seed_pair == (0, 1) and inc.registered == [0, 1, 2]
-    assert "from this pair (bootstrap sd" in inc.placements[2]
-    assert abs(inc.intrinsics[2].fx / true_f - 1) < 0.01 and inc.intrinsics[2].cx == cams[2].cx
-    err = pose_error_report([inc.cam_to_world[k] for k in range(3)], poses)
-    assert err.max_rel_rot_deg < 0.3
 
 
 def test_incremental_init_chains_only_by_a_strong_pair():

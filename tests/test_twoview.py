@@ -72,33 +72,3 @@ def test_real_pair_matches_ground_truth_geometry(shared_datasets):
     num = np.einsum("ij,ij->i", x2, Fx1)
     sampson = np.abs(num) / np.sqrt(Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2)
     assert np.median(sampson) < 1.5
-
-
-def test_focal_from_a_calibrated_partner_is_exact_and_says_when_it_is_not_determined():
-    """View 1 calibrated, view 2's principal point known: F fixes view 2's focal length (exact on
-    exact correspondences, a few 0.1 % at 0.5 px noise with a small bootstrap spread); on a plane F
-    is not determined, and the bootstrap spread says so."""
-    from calib.twoview import focal_from_calibrated_partner
-
-    K1, K2 = _K(900.0, 320.0, 240.0), _K(1400.0, 330.0, 250.0)
-    R = so3_exp(np.array([0.05, 0.35, -0.1]))
-    x1, x2, t = _two_views(K1, K2, R, np.array([1.5, -0.2, 0.4]), n=300)
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    F = np.linalg.inv(K2).T @ tx @ R @ np.linalg.inv(K1)
-    exact = focal_from_calibrated_partner(x1, x2, F, K1, (330.0, 250.0), (200.0, 8000.0))
-    assert exact.focal_px == pytest.approx(1400.0, rel=1e-5) and exact.cost < 1e-6
-    assert exact.log_sd < 1e-3
-    rng = np.random.default_rng(0)
-    n1, n2 = x1 + rng.normal(0, 0.5, x1.shape), x2 + rng.normal(0, 0.5, x2.shape)
-    F_est, inl = estimate_fundamental(n1, n2, threshold_px=1.5)
-    noisy = focal_from_calibrated_partner(n1[inl], n2[inl], F_est, K1, (330.0, 250.0), (200.0, 8000.0))
-    assert abs(noisy.focal_px / 1400.0 - 1) < 3 * max(noisy.log_sd, 1e-3) and noisy.log_sd < 0.05
-    # every point on one plane: F has a family of solutions, the focal spreads
-    X = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(-2, 2, 300), np.full(300, 10.0)])
-    p1 = (K1 @ X.T).T
-    p2 = (K2 @ (R @ X.T + t[:, None])).T
-    p1, p2 = p1[:, :2] / p1[:, 2:] + rng.normal(0, 0.5, (300, 2)), p2[:, :2] / p2[:, 2:] + rng.normal(0, 0.5, (300, 2))
-    F_plane, inl = estimate_fundamental(p1, p2, threshold_px=1.5)
-    if F_plane is not None:
-        flat = focal_from_calibrated_partner(p1[inl], p2[inl], F_plane, K1, (330.0, 250.0), (200.0, 8000.0))
-        assert flat.log_sd > 0.05  # recon.refine.PARTNER_FOCAL_MAX_LOG_SD refuses it
