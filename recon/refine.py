@@ -537,7 +537,7 @@ def incremental_init(
     reg = {a, b}
     reasons: dict[int, str] = {}
     placements: dict[int, str] = {}
-    memo: dict = {}  # outcomes of the chain checks, kept across the rounds
+    memo: dict[tuple[int, int], str] = {}  # `_reproduced` per pair, kept across the rounds
     while True:
         sub = _restrict(tracks, reg)
         kept, pts = triangulate_tracks(sub, features, intrinsics, [T if T is not None else np.eye(4) for T in c2w],
@@ -641,7 +641,8 @@ PAIR_SCALE_RADIUS = 0.05
 
 
 def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries, features, intrinsics,
-                   kept: Sequence[np.ndarray], pts: np.ndarray, min_inliers: int, memo: dict | None = None
+                   kept: Sequence[np.ndarray], pts: np.ndarray, min_inliers: int,
+                   memo: dict[tuple[int, int], str] | None = None
                    ) -> tuple[int, np.ndarray, str] | None:
     """Camera-to-world pose of the unregistered view with the strongest verified pair to a
     registered view r, from that pair's relative pose (rotation and baseline direction are exact
@@ -652,8 +653,8 @@ def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries,
     median depths in view r (a cruder guess, said so in the returned description). None when no
     unregistered view has a verified pair with a registered one of CHAIN_MIN_INLIERS inliers, or of
     `min_inliers` whose relative pose `_reproduced` confirms (the strongest pair that qualifies).
-    `memo` keeps the checks' outcomes across the registration's rounds (they depend only on the
-    calibrated views' intrinsics, which do not change)."""
+    `memo` keeps `_reproduced`'s outcome per pair across the registration's rounds (it depends only
+    on the calibrated views' intrinsics, which do not change)."""
     from scipy.spatial import cKDTree
 
     memo = {} if memo is None else memo
@@ -671,10 +672,10 @@ def _place_by_pair(unregistered: set[int], reg: set[int], c2w: list, geometries,
         if g.num_inliers >= CHAIN_MIN_INLIERS:
             best = (r, v, g, key)
             break
-        if ("reproduced", key) not in memo:
-            memo[("reproduced", key)] = _reproduced(g, features[key[0]], features[key[1]], intrinsics[key[0]],
-                                                    intrinsics[key[1]], min_inliers)
-        check = memo[("reproduced", key)]
+        if key not in memo:
+            memo[key] = _reproduced(g, features[key[0]], features[key[1]], intrinsics[key[0]], intrinsics[key[1]],
+                                    min_inliers)
+        check = memo[key]
         if check:
             best = (r, v, g, key)
             break
