@@ -8,7 +8,7 @@ import pytest
 from calib.camera import Intrinsics
 from recon.features import Features, TwoViewGeometry
 from recon.metrics import pose_error_report
-from recon.model_selection import chi2_threshold, cue_suspects, select_intrinsics
+from recon.model_selection import chi2_threshold, cue_suspects, intrinsics_identifiable, select_intrinsics
 from recon.refine import refine_poses
 from tests.recon_synthetic import look_at
 
@@ -176,3 +176,32 @@ def test_the_selection_tests_against_the_cue_precision_not_its_corroborated_conf
     plain = InputView("b.png", None, np.zeros((4, 4, 3)), source="vanishing", confidence=0.6,
                       candidates={"vanishing": {"intrinsics": {"fx": 900.0}, "confidence": 0.6}})
     assert _precision_confidence(plain) == pytest.approx(0.6)
+
+
+def test_identifiability_counts_the_known_intrinsics_against_the_metric_upgrade():
+    # self-calibration counting: sum of known parameters >= 8 (5 held, 4 focal free, 2 all free)
+    assert intrinsics_identifiable(2, [0, 1], [])  # Bougnoux: two focal lengths from two views (8)
+    assert not intrinsics_identifiable(2, [], [1])  # one held + one with its principal point free: 7
+    assert intrinsics_identifiable(3, [], [1])  # 5 + 5 + 2
+    assert not intrinsics_identifiable(3, [], [0, 1, 2])  # every view free: 6, four views are needed
+    assert intrinsics_identifiable(4, [], [0, 1, 2, 3])
+    assert intrinsics_identifiable(3, [0, 2], [1])  # 4 + 2 + 4
+
+
+def test_two_views_never_free_a_principal_point():
+    """With two views the tracks cannot determine a principal point (a one-parameter family fits
+    as well): even where they reject the cue, the principal points are not tested, and held."""
+    cams, poses, feats, geos = _scene(n_views=2, n_points=600, seed=4)
+    cue = list(cams)
+    cue[1] = _shift_pp(_with_focal(cams[1], 0.9), 12.0, -9.0)
+    _, sel = _select(cue, poses, feats, geos)
+    assert sel.tests[0].accepted and sel.tests[0].statistic > 10 * sel.tests[0].threshold
+    assert not any(t.larger.startswith("focal + principal point") for t in sel.tests)
+    assert all("principal point" not in d for d in sel.decisions.values())
+    assert [(c.cx, c.cy) for c in sel.intrinsics] == [(c.cx, c.cy) for c in cue]
+    # three views: 5 + 5 + 2 known parameters, the principal point of a rejected view is tested
+    cams3, poses3, feats3, geos3 = _scene(n_views=3, n_points=600, seed=4)
+    cue3 = list(cams3)
+    cue3[1] = _shift_pp(_with_focal(cams3[1], 0.9), 12.0, -9.0)
+    _, sel3 = _select(cue3, poses3, feats3, geos3)
+    assert any(t.larger.startswith("focal + principal point") for t in sel3.tests)
