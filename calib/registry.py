@@ -20,6 +20,12 @@ from typing import Any, Callable
 from calib.camera import Intrinsics
 
 
+def base_source(source: str) -> str:
+    """The method a view's intrinsics came from, without what the reconstruction did to them
+    since ("multiview+refined" -> "multiview"; "prior", "given ..." unchanged)."""
+    return str(source).split("+")[0]
+
+
 class CalibrationError(ValueError):
     """A calibration method cannot run with the given input or options (also `calib.auto.CalibrationError`)."""
 

@@ -171,7 +171,7 @@ def _calibration_descriptions(sources) -> dict[str, str]:
 
     out = {}
     for source in sources:
-        base = str(source).split("+")[0]
+        base = registry.base_source(source)
         if base in registry.names():
             out[base] = registry.get(base).description
     return dict(sorted(out.items()))

@@ -61,6 +61,7 @@ from typing import Any
 import numpy as np
 
 from calib.camera import Intrinsics
+from calib.registry import base_source
 from recon.refine import (
     RefineResult,
     _reprojection_errors,
@@ -278,7 +279,7 @@ def cue_focal_sigma(source: str, confidence: float) -> float:
     """The relative focal sigma a cue's confidence claims: the multi-view estimator's mapping
     confidence = 0.9 / sqrt(1 + (sigma / 2 %)^2) inverted (calib.multiview.result), applied to
     every estimated source; 0 for given intrinsics (a file, ground truth) and for confidence >= 0.9."""
-    base = source.split("+")[0]
+    base = base_source(source)
     if base in ("file", "given") or base.startswith("given") or not np.isfinite(confidence):
         return 0.0
     if confidence <= 0:
@@ -445,10 +446,11 @@ def cue_suspects(candidates: dict[int, dict[str, dict[str, Any]]], sources: dict
     out: dict[int, str] = {}
     for v, cands in candidates.items():
         reasons = []
-        chosen = (cands.get(sources.get(v, "").split("+")[0]) or {}).get("intrinsics")
+        chosen_name = base_source(sources.get(v, ""))
+        chosen = (cands.get(chosen_name) or {}).get("intrinsics")
         if chosen:
             for name, c in cands.items():
-                if name == sources.get(v, "").split("+")[0] or not c.get("intrinsics") or name == "prior":
+                if name == chosen_name or not c.get("intrinsics") or name == "prior":
                     continue
                 if float(c.get("confidence", 0.0)) < 0.3:
                     continue

@@ -31,6 +31,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from calib.camera import Intrinsics
+from calib.registry import base_source
 
 logger = logging.getLogger(__name__)
 
@@ -563,7 +564,7 @@ def guessed_views(views: list[InputView], idx: Sequence[int], opts: ReconOptions
     """Views whose intrinsics are only the field-of-view prior: their focal length and principal
     point are refined, anchored by the calibrated views - unless nothing anchors them (every view
     a guess) or `optimize_focal` frees all focal lengths anyway."""
-    guess = [k for k in idx if views[k].source.split("+")[0] == "prior"]
+    guess = [k for k in idx if base_source(views[k].source) == "prior"]
     if opts.optimize_focal or len(guess) == len(idx):
         return []
     return guess
@@ -698,7 +699,7 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
 
 
 def _is_given(view: InputView) -> bool:
-    return view.source.split("+")[0].startswith(("given", "file"))
+    return base_source(view.source).startswith(("given", "file"))
 
 
 def _wants_self_calibration(views: list[InputView], opts: ReconOptions) -> bool:
@@ -748,7 +749,7 @@ def _precision_confidence(view: InputView) -> float:
     precision before the corroboration (calib.auto.corroborated_confidence; the selection tests
     against that precision and takes the estimators' disagreement as its own evidence, in
     `cue_suspects`), else the reported confidence."""
-    cand = (view.candidates or {}).get(view.source.split("+")[0]) or {}
+    cand = (view.candidates or {}).get(base_source(view.source)) or {}
     return float(cand.get("precision_confidence", view.confidence))
 
 
@@ -765,7 +766,7 @@ def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[In
     suspects = cue_suspects({k: views[k].candidates for k in recon_idx}, {k: views[k].source for k in recon_idx},
                             precision)
     sigmas = {k: cue_focal_sigma(views[k].source, precision[k]) for k in recon_idx}
-    unanchored = all(views[k].source.split("+")[0] == "prior" for k in recon_idx)
+    unanchored = all(base_source(views[k].source) == "prior" for k in recon_idx)
     from recon.refine import build_tracks
 
     try:
@@ -888,7 +889,7 @@ def _discredited_with_replaced(views: list[InputView], recon_idx: list[int], che
     guess. Views whose cue came from an independent estimator (vanishing points, EXIF, a given
     file) keep it."""
     def joint(k: int) -> bool:
-        return views[k].source.split("+")[0] == "multiview"
+        return base_source(views[k].source) == "multiview"
 
     if not any(joint(k) for k in check.intrinsics):
         return []
