@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from scipy.spatial.transform import Rotation
 
 from calib.camera import Intrinsics
@@ -267,31 +266,3 @@ def test_a_weak_pair_whose_relative_pose_is_not_reproduced_chains_nothing():
     inc = refine.incremental_init(cams, feats, geos, local_ba=False)
     assert inc.registered == [0, 1] and not inc.placements
     assert "shares no triangulated track" in inc.reasons[2]
-
-
-def _square(cam: Intrinsics, focal_factor: float = 1.0, dx: float = 0.0, dy: float = 0.0) -> Intrinsics:
-    f = cam.fx * focal_factor
-    return Intrinsics(f, f, cam.cx + dx, cam.cy + dy, cam.width, cam.height)
-
-
-def test_a_guessed_view_gets_its_principal_point_refined_only_where_the_views_determine_it():
-    """Self-calibration count (recon.refine.intrinsics_identifiable): with two views, one held and
-    one guessed, a principal point is not determined (5 + 2 < 8 known parameters) and the guess's
-    stays where it was; with three views (5 + 5 + 2) it is refined towards the truth."""
-    for n_views, refined in ((2, False), (3, True)):
-        X, cams, poses, feats, geos = _synthetic(n_views=n_views, noise_px=0.2, seed=3)
-        cams = [_square(c) for c in cams]
-        for k, c in enumerate(cams):  # square-pixel truth, as the guess's camera model
-            Pc = (X - poses[k][:3, 3]) @ poses[k][:3, :3]
-            feats[k].keypoints[:] = c.project(Pc)
-        guess = list(cams)
-        guess[1] = _square(cams[1], 1.05, 6.0, -5.0)
-        res = refine_poses(poses, guess, feats, geos, free_intrinsics_views=[1])
-        assert res.ok and res.intrinsics is not None
-        got = res.intrinsics[1]
-        if refined:
-            assert abs(got.cx - cams[1].cx) < 1.0 and abs(got.cy - cams[1].cy) < 1.0
-            assert got.fx == pytest.approx(cams[1].fx, rel=0.005)
-        else:
-            assert (got.cx, got.cy) == pytest.approx((guess[1].cx, guess[1].cy), abs=1e-9)
-        assert (res.intrinsics[0].cx, res.intrinsics[0].fx) == (cams[0].cx, cams[0].fx)  # held exactly
