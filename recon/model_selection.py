@@ -63,11 +63,9 @@ import numpy as np
 from calib.camera import Intrinsics
 from calib.registry import base_source
 from recon.refine import (
-    METRIC_UPGRADE_DOF,
     RefineResult,
     _reprojection_errors,
     _run_ba,
-    intrinsics_identifiable,
     triangulate_tracks,
 )
 
@@ -222,6 +220,27 @@ def _pp_offset(cam: Intrinsics) -> float:
     return max(2 * abs(cam.cx - (cam.width - 1) / 2) / cam.width, 2 * abs(cam.cy - (cam.height - 1) / 2) / cam.height)
 
 
+#: known intrinsic parameters a metric reconstruction needs: the projective-to-metric upgrade
+#: has 15 - 7 = 8 degrees of freedom, and each view's known intrinsics give one constraint each
+#: (self-calibration counting: Pollefeys, Koch & Van Gool 1999, "n x known >= 8")
+METRIC_UPGRADE_DOF = 8
+#: known parameters of one square-pixel, zero-skew camera: held (all 5), focal length free (skew,
+#: aspect ratio and principal point: 4), focal length and principal point free (2)
+KNOWN_HELD, KNOWN_FOCAL_FREE, KNOWN_ALL_FREE = 5, 4, 2
+
+
+def intrinsics_identifiable(n_views: int, focal_free: Sequence[int], all_free: Sequence[int]) -> bool:
+    """Whether the tracks can determine the free intrinsics of `n_views` views at all (generic
+    counting): `all_free` views have focal length and principal point free, `focal_free` the focal
+    length alone, the others are held. Two views, one held and one with its principal point free:
+    5 + 2 = 7 < 8 - the fundamental matrix leaves a one-parameter family of principal points and
+    rotations that fit the tracks equally well (Bougnoux's two focal lengths are all two views
+    give), so a freed principal point there drifts wherever the misfit pulls it."""
+    pp, f = set(all_free), set(focal_free) - set(all_free)
+    known = KNOWN_HELD * (n_views - len(pp) - len(f)) + KNOWN_FOCAL_FREE * len(f) + KNOWN_ALL_FREE * len(pp)
+    return known >= METRIC_UPGRADE_DOF
+
+
 def _n_views(tracks) -> int:
     return len({int(v) for tr in tracks for v in tr[:, 0]})
 
@@ -310,10 +329,7 @@ def select_intrinsics(
     cue = [int(v) for v in views if int(v) not in guess and int(v) not in held
            and any(int(v) in tr[:, 0] for tr in tracks)]
     obs_view = np.concatenate([tr[:, 0] for tr in tracks]) if tracks else np.zeros(0, np.int64)
-    n_model = len({int(v) for v in views})
-    guess_pp = intrinsics_identifiable(n_model, [], guess)  # as refine_poses frees a guess
-    m0 = _fit("cue fixed", tracks, fixed, features, list(intrinsics), guess, True, guess_pp,
-              (3 if guess_pp else 1) * len(guess))
+    m0 = _fit("cue fixed", tracks, fixed, features, list(intrinsics), guess, True, True, 3 * len(guess))
     if m0 is None:
         raise ValueError("the adjustment with the cue fixed diverged (the guessed views' focal lengths ran off)")
     tests: list[ModelTest] = []
@@ -362,12 +378,13 @@ def select_intrinsics(
     # focal length the tracks already reject (a principal point is the weakest-constrained
     # intrinsic; freeing it where even the focal length fits lets it absorb pose error)
     pp_views = freed
+    n_model = len({int(v) for v in views})
     if pp_views and not intrinsics_identifiable(n_model, [], guess + pp_views):
         logger.info("model selection: principal points of views %s not tested: with %d views they are not "
                     "determined by the tracks (known intrinsics below %d)", pp_views, n_model, METRIC_UPGRADE_DOF)
         pp_views = []
     if pp_views:
-        extra = best.n_extra + 2 * len(pp_views) + (0 if guess_pp else 2 * len(guess))
+        extra = best.n_extra + 2 * len(pp_views)
         m2 = _fit(f"focal + principal point free (views {pp_views})", tracks, best, features, best.intrinsics,
                   guess + pp_views, True, True, extra)
         if m2 is not None:

@@ -176,8 +176,8 @@ class RefineResult:
             "rounds": self.rounds,
             "intrinsics": ("fixed (focal lengths and principal points not refined)" if self.intrinsics is None
                            else "focal lengths refined, principal points fixed" if not self.free_views
-                           else f"fixed, except views {sorted(self.free_views)} (guessed intrinsics: focal length "
-                                "refined, and the principal point where the views determine it)"),
+                           else f"fixed, except views {sorted(self.free_views)} (guessed intrinsics: focal "
+                                "length and principal point refined)"),
             **({"intrinsics_selection": self.selection} if self.selection is not None else {}),
         }
 
@@ -200,27 +200,6 @@ def _reprojection_errors(tracks, points, features, intrinsics, cam_to_world) -> 
     return np.split(err, np.cumsum(lens)[:-1])
 
 
-#: known intrinsic parameters a metric reconstruction needs: the projective-to-metric upgrade
-#: has 15 - 7 = 8 degrees of freedom, and each view's known intrinsics give one constraint each
-#: (self-calibration counting: Pollefeys, Koch & Van Gool 1999, "n x known >= 8")
-METRIC_UPGRADE_DOF = 8
-#: known parameters of one square-pixel, zero-skew camera: held (all 5), focal length free (skew,
-#: aspect ratio and principal point: 4), focal length and principal point free (2)
-KNOWN_HELD, KNOWN_FOCAL_FREE, KNOWN_ALL_FREE = 5, 4, 2
-
-
-def intrinsics_identifiable(n_views: int, focal_free: Sequence[int], all_free: Sequence[int]) -> bool:
-    """Whether the tracks can determine the free intrinsics of `n_views` views at all (generic
-    counting): `all_free` views have focal length and principal point free, `focal_free` the focal
-    length alone, the others are held. Two views, one held and one with its principal point free:
-    5 + 2 = 7 < 8 - the fundamental matrix leaves a one-parameter family of principal points and
-    rotations that fit the tracks equally well (Bougnoux's two focal lengths are all two views
-    give), so a freed principal point there drifts wherever the misfit pulls it."""
-    pp, f = set(all_free), set(focal_free) - set(all_free)
-    known = KNOWN_HELD * (n_views - len(pp) - len(f)) + KNOWN_FOCAL_FREE * len(f) + KNOWN_ALL_FREE * len(pp)
-    return known >= METRIC_UPGRADE_DOF
-
-
 def _ba_camera(cam: Intrinsics, camera_id: int, free: bool):
     """The pycolmap camera of one view in the bundle adjustment: PINHOLE when its intrinsics are
     held; a freed camera with square pixels (fx = fy, as every estimator here returns) becomes
@@ -237,14 +216,12 @@ def _ba_camera(cam: Intrinsics, camera_id: int, free: bool):
 def _bundle_adjust(tracks, points, features, intrinsics, cam_to_world, loss_scale_px, max_iterations,
                    refine_focal=False, num_threads=1, refine_pp=False, free_views=frozenset()):
     """One pycolmap bundle adjustment (the `refine_poses` flags): every view's intrinsics free
-    with `refine_focal` / `refine_pp`, else only `free_views` (focal length, and principal point
-    where `intrinsics_identifiable`)."""
+    with `refine_focal` / `refine_pp`, else only `free_views` (focal length and principal point)."""
     used = {int(v) for tr in tracks for v in tr[:, 0]}
     if refine_focal or refine_pp:
         variable, focal, pp = used, bool(refine_focal or free_views), bool(refine_pp or free_views)
-    else:  # guessed views: a principal point only where the tracks can determine it
-        variable = {int(v) for v in free_views}
-        focal, pp = True, intrinsics_identifiable(len(used), [], sorted(variable & used))
+    else:
+        variable, focal, pp = {int(v) for v in free_views}, True, True
     return _run_ba(tracks, points, features, intrinsics, cam_to_world, variable, focal, pp, loss_scale_px,
                    max_iterations, num_threads)
 
