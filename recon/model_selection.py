@@ -379,9 +379,11 @@ def select_intrinsics(
     # intrinsic; freeing it where even the focal length fits lets it absorb pose error)
     pp_views = freed
     n_model = len({int(v) for v in views})
+    pp_untested = ""
     if pp_views and not intrinsics_identifiable(n_model, [], guess + pp_views):
-        logger.info("model selection: principal points of views %s not tested: with %d views they are not "
-                    "determined by the tracks (known intrinsics below %d)", pp_views, n_model, METRIC_UPGRADE_DOF)
+        pp_untested = (f"not tested: {n_model} views do not determine it (known intrinsic parameters below "
+                       f"{METRIC_UPGRADE_DOF})")
+        logger.info("model selection: principal points of views %s %s", pp_views, pp_untested)
         pp_views = []
     if pp_views:
         extra = best.n_extra + 2 * len(pp_views)
@@ -428,6 +430,8 @@ def select_intrinsics(
                        "observations": int((obs_view == v).sum())}
         if v in suspects:
             per_view[v]["suspect"] = suspects[v]
+        if pp_untested and v in freed:
+            per_view[v]["principal_point"] = pp_untested
     sigma = float(np.sqrt(tests[-1].sigma2_px2)) if tests else float("nan")
     for t in tests:
         logger.info("model selection: %s vs %s on views %s: statistic %.1f vs chi2(%d, %.3f) = %.1f -> %s",

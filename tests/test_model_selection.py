@@ -199,6 +199,8 @@ def test_two_views_never_free_a_principal_point():
     assert not any(t.larger.startswith("focal + principal point") for t in sel.tests)
     assert all("principal point" not in d for d in sel.decisions.values())
     assert [(c.cx, c.cy) for c in sel.intrinsics] == [(c.cx, c.cy) for c in cue]
+    freed = [v for v, d in sel.decisions.items() if d.startswith("refined")]
+    assert freed and all(sel.per_view[v]["principal_point"].startswith("not tested: 2 views") for v in freed)
     # three views: 5 + 5 + 2 known parameters, the principal point of a rejected view is tested
     cams3, poses3, feats3, geos3 = _scene(n_views=3, n_points=600, seed=4)
     cue3 = list(cams3)
