@@ -183,18 +183,21 @@ def focal_ran_off(start: Sequence[Intrinsics], result: Sequence[Intrinsics]) -> 
 
 
 def _fit(name, tracks, start: _Fit | RefineResult, features, intrinsics, variable, focal, pp,
-         n_extra_params) -> _Fit | None:
+         n_extra_params, reference: Sequence[Intrinsics] | None = None) -> _Fit | None:
     """The adjustment with the cameras `variable` free (focal / principal point), from `start`;
-    None when it diverges (a focal length not positive, not finite or off by FOCAL_RANGE)."""
+    None when it diverges (a focal length not positive, not finite or off by FOCAL_RANGE from
+    `reference`, the cue: measured from each step's start instead, a chain of freed models could
+    walk 10x per step - castle 5 every 2nd, random, seed 4 ended 16x the cue)."""
     try:
         c2w, pts, _, intr = _run_ba(tracks, start.points, features, intrinsics, start.cam_to_world, variable, focal,
                                     pp, LOSS_SCALE_PX, 100)
     except ValueError as exc:  # calib.camera.Intrinsics rejects a non-positive focal length
         logger.info("model selection: %s diverged (%s)", name, exc)
         return None
-    if focal_ran_off(intrinsics, intr):
-        logger.info("model selection: %s diverged (focal ratios %s)", name,
-                    [round(b.fx / a.fx, 3) for a, b in zip(intrinsics, intr)])
+    ref = list(intrinsics) if reference is None else list(reference)
+    if focal_ran_off(ref, intr):
+        logger.info("model selection: %s diverged (focal ratios to the cue %s)", name,
+                    [round(b.fx / a.fx, 3) for a, b in zip(ref, intr)])
         return None
     cost, oc, e2 = _robust_cost(_reprojection_errors(tracks, pts, features, intr, c2w))
     n_params = 3 * len(tracks) + 6 * _n_views(tracks) - 7 + n_extra_params
@@ -329,7 +332,8 @@ def select_intrinsics(
     cue = [int(v) for v in views if int(v) not in guess and int(v) not in held
            and any(int(v) in tr[:, 0] for tr in tracks)]
     obs_view = np.concatenate([tr[:, 0] for tr in tracks]) if tracks else np.zeros(0, np.int64)
-    m0 = _fit("cue fixed", tracks, fixed, features, list(intrinsics), guess, True, True, 3 * len(guess))
+    cue0 = list(intrinsics)  # every freed focal length is judged against the cue it started from
+    m0 = _fit("cue fixed", tracks, fixed, features, cue0, guess, True, True, 3 * len(guess), cue0)
     if m0 is None:
         raise ValueError("the adjustment with the cue fixed diverged (the guessed views' focal lengths ran off)")
     tests: list[ModelTest] = []
@@ -338,7 +342,7 @@ def select_intrinsics(
         # joint test: does freeing every cue view's focal length explain the tracks better?
         df_all = sum(_focal_df(intrinsics[v]) for v in cue)
         m_all = _fit(f"focal free (views {cue})", tracks, m0, features, m0.intrinsics, guess + cue, True, False,
-                     3 * len(guess) + df_all)
+                     3 * len(guess) + df_all, cue0)
         joint = _test(m0, m_all, cue, df_all, obs_view) if m_all is not None else None
         if joint is not None:
             tests.append(joint)
@@ -355,7 +359,7 @@ def select_intrinsics(
             for v in remaining:
                 df = _focal_df(intrinsics[v])
                 m1 = _fit(f"focal free (views {sorted(freed + [v])})", tracks, best, features, best.intrinsics,
-                          guess + freed + [v], True, False, best.n_extra + df)
+                          guess + freed + [v], True, False, best.n_extra + df, cue0)
                 if m1 is None:
                     continue
                 t = _test(best, m1, [v], df, obs_view, level)
@@ -388,7 +392,7 @@ def select_intrinsics(
     if pp_views:
         extra = best.n_extra + 2 * len(pp_views)
         m2 = _fit(f"focal + principal point free (views {pp_views})", tracks, best, features, best.intrinsics,
-                  guess + pp_views, True, True, extra)
+                  guess + pp_views, True, True, extra, cue0)
         if m2 is not None:
             t = _test(best, m2, pp_views, 2 * len(pp_views), obs_view)
             tests.append(t)
@@ -406,7 +410,7 @@ def select_intrinsics(
             c = start[v]
             start[v] = Intrinsics(c.fx, c.fy, (c.width - 1) / 2.0, (c.height - 1) / 2.0, c.width, c.height)
         mc = _fit(f"principal points centred, focal free (views {off})", tracks, best, features, start,
-                  guess + freed + off, True, False, best.n_extra + sum(_focal_df(intrinsics[v]) for v in off))
+                  guess + freed + off, True, False, best.n_extra + sum(_focal_df(intrinsics[v]) for v in off), cue0)
         if mc is not None:
             t = _test(mc, best, off, 2 * len(off), obs_view)  # the cue (larger) against the centred model
             t.smaller, t.larger = mc.name, best.name
