@@ -207,3 +207,22 @@ def test_two_views_never_free_a_principal_point():
     cue3[1] = _shift_pp(_with_focal(cams3[1], 0.9), 12.0, -9.0)
     _, sel3 = _select(cue3, poses3, feats3, geos3)
     assert any(t.larger.startswith("focal + principal point") for t in sel3.tests)
+
+
+def test_a_freed_focal_length_has_run_off_when_it_leaves_the_range_of_the_cue():
+    """Each model starts from the one chosen before it, but run-off is judged against the cue:
+    a fit that lands 20x from the cue is no fit, even if its own start was already far off."""
+    from recon.model_selection import FOCAL_RANGE, _fit
+    from recon.refine import build_tracks, triangulate_tracks
+
+    cams, poses, feats, geos = _scene(n_views=3, seed=6)
+    fixed = refine_poses(poses, cams, feats, geos)
+    tracks = build_tracks(3, geos)
+    kept, _ = triangulate_tracks(tracks, feats, cams, fixed.cam_to_world, max_error_px=4.0)
+    assert FOCAL_RANGE < 20
+    far_cue = list(cams)
+    far_cue[1] = _with_focal(cams[1], 1 / 20)  # the cue 20x short; the start (the truth) is not
+    args = ("focal free (views [1])", kept, fixed, feats, list(cams), [1], True, False, 1)
+    assert _fit(*args) is not None  # judged against its own start: a fit
+    assert _fit(*args, reference=far_cue) is None  # judged against the cue: run off
+    assert _fit(*args, reference=list(cams)) is not None
