@@ -196,8 +196,8 @@ def _fit(name, tracks, start: _Fit | RefineResult, features, intrinsics, variabl
         return None
     ref = list(intrinsics) if reference is None else list(reference)
     if focal_ran_off(ref, intr):
-        logger.info("model selection: %s diverged (focal ratios to the cue %s)", name,
-                    [round(b.fx / a.fx, 3) for a, b in zip(ref, intr)])
+        logger.info("model selection: %s diverged (focal ratios to the %s %s)", name,
+                    "start" if reference is None else "cue", [round(b.fx / a.fx, 3) for a, b in zip(ref, intr)])
         return None
     cost, oc, e2 = _robust_cost(_reprojection_errors(tracks, pts, features, intr, c2w))
     n_params = 3 * len(tracks) + 6 * _n_views(tracks) - 7 + n_extra_params
