@@ -271,6 +271,11 @@ def _intrinsics_lines(rep: dict[str, Any]) -> list[str]:
         lines.append(f"- self-calibrated alternative: {sc['decision']} ({sc['reason']}"
                      + (f"; statistic {sc['statistic']:.1f} vs chi2({sc['df']}) {sc['chi2_threshold']:.1f}"
                         if sc.get("df") else "") + ")")
+        pd = sc.get("pose_disagreement")
+        if pd and pd.get("max_rel_rot_deg") is not None:
+            lines.append(f"- poses of the two models differ by up to {pd['max_rel_rot_deg']:.2f} deg (relative rotation)"
+                         + (": AMBIGUOUS - the tracks fit both equally well, so the poses are uncertain by about "
+                            "that much" if pd.get("ambiguous") else ""))
     return lines
 
 

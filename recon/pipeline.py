@@ -741,6 +741,12 @@ def _self_calibration_stage(views: list[InputView], work, pm, res, feat_cams: li
     check = compare_with_self_calibration(pm.features, pm.raw_matches, recon_idx, cams, res.cam_to_world,
                                           [w.image for w in work], tested, seed=opts.seed, peer=peer)
     timings["self_calibration_s"] = time.perf_counter() - t0
+    if check.poses is not None and check.poses.ambiguous and not check.replaced:
+        worst = sorted(check.poses.per_view_deg, key=lambda k: -check.poses.per_view_deg[k])
+        logger.warning("poses uncertain: the tracks fit the cue's reconstruction and the self-calibrated one equally "
+                       "well (statistic %.1f within +-%.1f), and their relative rotations differ by up to %.1f deg "
+                       "(views %s most); a cue error the residuals cannot see is possible", check.statistic,
+                       check.threshold, check.poses.max_rel_rot_deg, ", ".join(views[k].name for k in worst[:2]))
     return check
 
 

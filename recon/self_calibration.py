@@ -25,6 +25,12 @@ per-coordinate residual variance (robust, floored at the keypoint accuracy). A c
 fits as well with fewer free parameters and is kept; one that is wrong pays for it in every
 observation it cannot explain. The comparison covers the views both reconstructions registered
 (a view the alternative did not register keeps its cue).
+
+How far apart the two models' poses are is reported as well (`PoseDisagreement`): where the test
+cannot separate them (|statistic| within the threshold), the tracks support both, and the angle
+between their relative rotations is the uncertainty the data leave in the poses - a wrong cue
+that the residuals cannot see shows up there (castle-P19 3 views every 3rd, centred, seed 2: cue
+12 % off on one view, both models at the same cost and 4.5 deg apart; the result is 3.2 deg off).
 """
 
 from __future__ import annotations
@@ -56,6 +62,44 @@ START_MAX_ERROR_PX = 8.0
 #: tracks seen in at least three views, when there are this many, are the data both models are
 #: judged on (see `judged_tracks`)
 MIN_MULTI_VIEW_TRACKS = 30
+#: disagreement (deg, max relative rotation) of two models the test cannot separate above which
+#: the poses are reported as ambiguous (`PoseDisagreement.ambiguous`): the pose suite's accuracy
+#: target for the centred protocol
+AMBIGUOUS_POSES_DEG = 1.0
+
+
+@dataclass
+class PoseDisagreement:
+    """How far apart the cue's and the self-calibrated model's poses are, both adjusted on the
+    judged tracks: max_rel_rot_deg over every pair of the views both registered (the angle
+    between the two relative rotations; gauge-free), per_view_deg the largest over the pairs
+    with that view. `ambiguous`: the test could not separate the models (|statistic| <=
+    threshold) and they disagree by more than AMBIGUOUS_POSES_DEG - the poses are then uncertain
+    by about that angle, whichever model is kept."""
+
+    max_rel_rot_deg: float
+    per_view_deg: dict[int, float]
+    ambiguous: bool = False
+
+    def to_json(self, name) -> dict[str, Any]:
+        return {"max_rel_rot_deg": self.max_rel_rot_deg, "ambiguous": self.ambiguous,
+                "ambiguous_above_deg": AMBIGUOUS_POSES_DEG,
+                "per_view_deg": {name(k): v for k, v in self.per_view_deg.items()}}
+
+
+def pose_disagreement(a: Mapping[int, np.ndarray], b: Mapping[int, np.ndarray]) -> PoseDisagreement:
+    """Relative-rotation disagreement of two camera-to-world pose sets over the views in both."""
+    from recon.metrics import pair_indices, relative_rotation_errors
+
+    views = sorted(set(a) & set(b))
+    if len(views) < 2:
+        return PoseDisagreement(float("nan"), {})
+    errs = relative_rotation_errors([a[v] for v in views], [b[v] for v in views])
+    per_view = {v: 0.0 for v in views}
+    for (i, j), e in zip(pair_indices(len(views)), errs):
+        for v in (views[i], views[j]):
+            per_view[v] = max(per_view[v], float(e))
+    return PoseDisagreement(float(np.max(errs)), per_view)
 
 
 @dataclass
@@ -78,6 +122,7 @@ class SelfCalibrationCheck:
     cam_to_world: dict[int, np.ndarray] = field(default_factory=dict)
     focal_ratio: dict[int, float] = field(default_factory=dict)  # alternative / cue
     peer_seconds: float = float("nan")
+    poses: PoseDisagreement | None = None  # the two models' poses compared, when both were adjusted
 
     @property
     def replaced(self) -> bool:
@@ -90,7 +135,8 @@ class SelfCalibrationCheck:
                 "statistic": self.statistic, "chi2_threshold": self.threshold, "df": self.df,
                 "level": TEST_LEVEL, "observations": self.observations, "peer_seconds": self.peer_seconds,
                 "focal_ratio_alternative_to_cue": {name(k): v for k, v in self.focal_ratio.items()},
-                "intrinsics": {name(k): c.to_dict() for k, c in self.intrinsics.items()}}
+                "intrinsics": {name(k): c.to_dict() for k, c in self.intrinsics.items()},
+                "pose_disagreement": None if self.poses is None else self.poses.to_json(name)}
 
 
 def fundamental_tracks(features: Sequence[Features], raw_matches: Mapping[tuple[int, int], np.ndarray],
@@ -262,10 +308,12 @@ def compare_with_self_calibration(
          else "the cue explains the tracks as well as the self-calibrated model") + f" ({data}{subset})",
         cost_cue, cost_alt, sigma2, float(statistic), threshold, df, n_obs,
         focal_ratio={v: float(alt_fit[1][v].fx / cue_cams[v].fx) for v in views}, peer_seconds=seconds)
+    check.poses = pose_disagreement({v: cue_fit[0][v] for v in views}, {v: alt_fit[0][v] for v in views})
+    check.poses.ambiguous = bool(abs(statistic) <= threshold and check.poses.max_rel_rot_deg > AMBIGUOUS_POSES_DEG)
     if check.replaced:
         check.intrinsics = {v: alt_fit[1][v] for v in tested}
         check.cam_to_world = {v: alt_fit[0][v] for v in views}
     logger.info("self-calibrated alternative: cue %.1f px^2, self-calibrated %.1f px^2 over %d observations "
-                "(statistic %.1f vs chi2(%d, %.3f) = %.1f) -> %s", cost_cue, cost_alt, n_obs, statistic, df,
-                TEST_LEVEL, threshold, check.decision)
+                "(statistic %.1f vs chi2(%d, %.3f) = %.1f) -> %s; their poses differ by %.2f deg", cost_cue, cost_alt,
+                n_obs, statistic, df, TEST_LEVEL, threshold, check.decision, check.poses.max_rel_rot_deg)
     return check
