@@ -72,8 +72,8 @@ AMBIGUOUS_POSES_DEG = 1.0
 class PoseDisagreement:
     """How far apart the cue's and the self-calibrated model's poses are, both adjusted on the
     judged tracks: max_rel_rot_deg over every pair of the views both registered (the angle
-    between the two relative rotations; gauge-free), per_view_deg the largest over the pairs
-    with that view. `ambiguous`: the test could not separate the models (|statistic| <=
+    between the two relative rotations; gauge-free), per_view_deg the median over the pairs
+    with that view (a view whose every pair disagrees stands out). `ambiguous`: the test could not separate the models (|statistic| <=
     threshold) and they disagree by more than AMBIGUOUS_POSES_DEG - the poses are then uncertain
     by about that angle, whichever model is kept."""
 
@@ -95,11 +95,17 @@ def pose_disagreement(a: Mapping[int, np.ndarray], b: Mapping[int, np.ndarray]) 
     if len(views) < 2:
         return PoseDisagreement(float("nan"), {})
     errs = relative_rotation_errors([a[v] for v in views], [b[v] for v in views])
-    per_view = {v: 0.0 for v in views}
+    per_pair: dict[int, list[float]] = {v: [] for v in views}
     for (i, j), e in zip(pair_indices(len(views)), errs):
-        for v in (views[i], views[j]):
-            per_view[v] = max(per_view[v], float(e))
-    return PoseDisagreement(float(np.max(errs)), per_view)
+        per_pair[views[i]].append(float(e))
+        per_pair[views[j]].append(float(e))
+    return PoseDisagreement(float(np.max(errs)), {v: float(np.median(e)) for v, e in per_pair.items()})
+
+
+def poses_ambiguous(statistic: float, threshold: float, disagreement_deg: float) -> bool:
+    """The test separates neither model (|statistic| <= threshold: neither explains the tracks
+    clearly better) and their poses are more than AMBIGUOUS_POSES_DEG apart."""
+    return bool(abs(statistic) <= threshold and disagreement_deg > AMBIGUOUS_POSES_DEG)
 
 
 @dataclass
@@ -309,7 +315,7 @@ def compare_with_self_calibration(
         cost_cue, cost_alt, sigma2, float(statistic), threshold, df, n_obs,
         focal_ratio={v: float(alt_fit[1][v].fx / cue_cams[v].fx) for v in views}, peer_seconds=seconds)
     check.poses = pose_disagreement({v: cue_fit[0][v] for v in views}, {v: alt_fit[0][v] for v in views})
-    check.poses.ambiguous = bool(abs(statistic) <= threshold and check.poses.max_rel_rot_deg > AMBIGUOUS_POSES_DEG)
+    check.poses.ambiguous = poses_ambiguous(statistic, threshold, check.poses.max_rel_rot_deg)
     if check.replaced:
         check.intrinsics = {v: alt_fit[1][v] for v in tested}
         check.cam_to_world = {v: alt_fit[0][v] for v in views}

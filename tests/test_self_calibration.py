@@ -78,6 +78,9 @@ def test_a_right_cue_is_kept(monkeypatch):
     assert not check.intrinsics  # nothing to replace
     # both models agree, up to the common drift of four free focal lengths along focal/depth (~2 %)
     assert all(abs(r - 1.0) < 0.03 for r in check.focal_ratio.values())
+    # ... and so do their poses, up to what that drift turns them (0.35 deg; the noise ~0.05)
+    assert check.poses.max_rel_rot_deg < 0.5 and not check.poses.ambiguous
+    assert set(check.poses.per_view_deg) == {0, 1, 2, 3}
 
 
 def test_a_far_cue_is_replaced_by_the_self_calibrated_model(monkeypatch):
@@ -95,6 +98,46 @@ def test_a_far_cue_is_replaced_by_the_self_calibrated_model(monkeypatch):
     assert pose_error_report(est, poses).max_rel_rot_deg < 0.5
     doc = check.to_json({k: f"v{k}" for k in range(4)})
     assert doc["decision"] == "replaced" and set(doc["intrinsics"]) == {"v0", "v1", "v2", "v3"}
+    # the cue's model is bent by the wrong focal length (all of it, not only view 1: 2.4 deg at
+    # most), so the poses disagree - but the test separated the models: not ambiguous
+    assert check.poses.max_rel_rot_deg > 1.0 and not check.poses.ambiguous
+    assert doc["pose_disagreement"]["max_rel_rot_deg"] == pytest.approx(check.poses.max_rel_rot_deg)
+    assert set(doc["pose_disagreement"]["per_view_deg"]) == {"v0", "v1", "v2", "v3"}
+
+
+def test_pose_disagreement_is_the_worst_relative_rotation_difference():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    a = {}
+    for k in range(4):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(rng.normal(0, 0.5, 3)).as_matrix()
+        T[:3, 3] = rng.normal(0, 1, 3)
+        a[k] = T
+    G = np.eye(4)  # a change of world frame (gauge) changes nothing
+    G[:3, :3] = Rotation.from_rotvec([0.3, -1.0, 0.2]).as_matrix()
+    G[:3, 3] = [5.0, 1.0, -2.0]
+    b = {k: G @ T for k, T in a.items()}
+    same = sc.pose_disagreement(a, b)
+    assert same.max_rel_rot_deg == pytest.approx(0.0, abs=1e-6)
+    # view 2 turned by 3 deg in its own frame: every pair with view 2 is 3 deg off, the others 0
+    b[2] = b[2].copy()
+    b[2][:3, :3] = b[2][:3, :3] @ Rotation.from_rotvec(np.radians(3.0) * np.array([0.0, 1.0, 0.0])).as_matrix()
+    d = sc.pose_disagreement(a, {**b, 7: np.eye(4)})  # a view in one set only is ignored
+    assert d.max_rel_rot_deg == pytest.approx(3.0, abs=1e-9)
+    # median over each view's pairs: view 2's three pairs are 3 deg off, the others' one of three
+    assert d.per_view_deg == pytest.approx({0: 0.0, 1: 0.0, 2: 3.0, 3: 0.0}, abs=1e-9)
+    assert sc.pose_disagreement({0: a[0]}, b).per_view_deg == {}
+
+
+def test_poses_are_ambiguous_only_where_the_test_separates_neither_model():
+    thr = 16.27
+    assert sc.poses_ambiguous(0.8, thr, 4.5)  # equal fit, 4.5 deg apart
+    assert sc.poses_ambiguous(-thr, thr, 1.01)
+    assert not sc.poses_ambiguous(0.8, thr, sc.AMBIGUOUS_POSES_DEG)  # close enough
+    assert not sc.poses_ambiguous(thr + 0.1, thr, 20.0)  # the alternative is clearly better (replaced)
+    assert not sc.poses_ambiguous(-900.0, thr, 14.0)  # the cue is clearly better: the alternative is wrong
 
 
 def test_the_check_is_not_run_without_a_questioned_view_or_a_full_peer(monkeypatch):
@@ -214,3 +257,17 @@ def test_a_multiview_cue_falls_with_the_replaced_views_of_the_same_estimate():
     assert _discredited_with_replaced(views, [0, 2, 3, 4], check) == []  # v1 not reconstructed
     only_vanishing = sc.SelfCalibrationCheck("replaced", intrinsics={3: cam})
     assert _discredited_with_replaced(views, [0, 1, 2, 3, 4], only_vanishing) == []
+
+
+def test_the_report_says_when_the_poses_are_ambiguous():
+    from pipelines.report import _intrinsics_lines
+
+    check = {"decision": "kept", "reason": "the cue explains the tracks as well", "statistic": 0.8,
+             "df": 3, "chi2_threshold": 16.27,
+             "pose_disagreement": {"max_rel_rot_deg": 4.52, "ambiguous": True, "per_view_deg": {}}}
+    lines = _intrinsics_lines({"self_calibration": check})
+    assert lines[-1].startswith("- poses of the two models differ by up to 4.52 deg") and "AMBIGUOUS" in lines[-1]
+    check["pose_disagreement"] = {"max_rel_rot_deg": 0.12, "ambiguous": False, "per_view_deg": {}}
+    assert "AMBIGUOUS" not in _intrinsics_lines({"self_calibration": check})[-1]
+    check["pose_disagreement"] = None  # the comparison did not get as far as both adjustments
+    assert not any("differ" in line for line in _intrinsics_lines({"self_calibration": check}))
