@@ -1,0 +1,155 @@
+"""Does the pose disagreement predict the pose error? (`python -m pipelines.pose_ambiguity SUITE.json`)
+
+`recon.self_calibration` adjusts two models on the same tracks - the cue's (intrinsics held) and
+the self-calibrated one - and reports how far their relative rotations are apart
+(`pose_disagreement`). Where its test separates neither model (|statistic| <= threshold) the
+tracks support both, so the disagreement is the uncertainty the data leave in the poses, and the
+pipeline warns above `AMBIGUOUS_POSES_DEG` ("poses uncertain"). This script reads the ours-calib
+rows of a `bench_pose_error --json` file (any suite) and sets each run's disagreement against its
+actual max relative-rotation error, per decision of the test: a table by disagreement band, a
+scatter plot (PNG) and the samples (JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recon.self_calibration import AMBIGUOUS_POSES_DEG
+
+#: disagreement bands of the table (deg)
+BANDS = (0.0, 0.5, 1.0, 2.0, 5.0, float("inf"))
+#: error (deg) above which a run counts as wrong in the table
+WRONG_DEG = 1.0
+
+
+@dataclass
+class DisagreementSample:
+    run: str
+    disagreement_deg: float
+    error_deg: float  # max relative-rotation error of the output, over the registered views
+    statistic: float
+    threshold: float
+    decision: str  # of the comparison: kept / replaced
+    ambiguous: bool
+    all_registered: bool
+
+    @property
+    def group(self) -> str:
+        if self.decision == "replaced":
+            return "replaced"
+        return "tie" if abs(self.statistic) <= self.threshold else "cue clearly better"
+
+
+def samples_from_runs(runs: Sequence[dict[str, Any]]) -> list[DisagreementSample]:
+    """One sample per ours-calib run whose comparison adjusted both models."""
+    out = []
+    for r in runs:
+        sc = r.get("self_calibration") or {}
+        pd = sc.get("pose_disagreement")
+        if r.get("row") != "ours-calib" or not pd or r.get("max_rel_rot_deg") is None:
+            continue
+        if not np.isfinite(pd.get("max_rel_rot_deg", float("nan"))):
+            continue
+        name = f"{r.get('setting', r.get('dataset'))} seed {r.get('seed')}"
+        out.append(DisagreementSample(name, float(pd["max_rel_rot_deg"]), float(r["max_rel_rot_deg"]),
+                                      float(sc["statistic"]), float(sc["chi2_threshold"]), sc["decision"],
+                                      bool(pd.get("ambiguous")), r.get("registered") == r.get("n_views")))
+    return out
+
+
+def band_table(samples: Sequence[DisagreementSample]) -> list[dict[str, Any]]:
+    """Per group and disagreement band: runs, median and worst error, share above WRONG_DEG."""
+    rows = []
+    for group in ("tie", "cue clearly better", "replaced"):
+        sel = [s for s in samples if s.group == group]
+        for lo, hi in zip(BANDS[:-1], BANDS[1:]):
+            e = np.array([s.error_deg for s in sel if lo <= s.disagreement_deg < hi])
+            rows.append({"group": group, "from_deg": lo, "to_deg": hi if np.isfinite(hi) else None, "runs": int(len(e)),
+                         "median_error_deg": float(np.median(e)) if len(e) else None,
+                         "worst_error_deg": float(e.max()) if len(e) else None,
+                         "share_wrong": float(np.mean(e > WRONG_DEG)) if len(e) else None})
+    return rows
+
+
+def flag_summary(samples: Sequence[DisagreementSample]) -> dict[str, Any]:
+    """How well the warning separates: among flagged runs the share wrong; among the test's ties
+    that are wrong, the share flagged."""
+    flagged = [s for s in samples if s.ambiguous]
+    wrong_ties = [s for s in samples if s.group == "tie" and s.error_deg > WRONG_DEG]
+    return {"flagged": len(flagged), "flagged_wrong": sum(s.error_deg > WRONG_DEG for s in flagged),
+            "ties": sum(s.group == "tie" for s in samples), "ties_wrong": len(wrong_ties),
+            "ties_wrong_flagged": sum(s.ambiguous for s in wrong_ties),
+            "ambiguous_above_deg": AMBIGUOUS_POSES_DEG, "wrong_above_deg": WRONG_DEG}
+
+
+def markdown(samples: Sequence[DisagreementSample]) -> str:
+    s = flag_summary(samples)
+    lines = [f"{len(samples)} runs whose comparison adjusted both models. Flagged ambiguous (tie and "
+             f"disagreement > {AMBIGUOUS_POSES_DEG:g} deg): {s['flagged']}, of which {s['flagged_wrong']} are more "
+             f"than {WRONG_DEG:g} deg off. Ties more than {WRONG_DEG:g} deg off: {s['ties_wrong']} of {s['ties']}, "
+             f"{s['ties_wrong_flagged']} of them flagged.", "",
+             "| test outcome | disagreement (deg) | runs | median error (deg) | worst (deg) | error > 1 deg |",
+             "|---|---|---|---|---|---|"]
+    for r in band_table(samples):
+        if not r["runs"]:
+            continue
+        hi = "" if r["to_deg"] is None else f"{r['to_deg']:g}"
+        lines.append(f"| {r['group']} | {r['from_deg']:g}-{hi} | {r['runs']} | {r['median_error_deg']:.2f} | "
+                     f"{r['worst_error_deg']:.2f} | {100 * r['share_wrong']:.0f} % |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(samples: Sequence[DisagreementSample], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.8))
+    styles = {"tie": ("tab:blue", "o"), "cue clearly better": ("tab:grey", "s"), "replaced": ("tab:orange", "^")}
+    for group, (color, marker) in styles.items():
+        sel = [s for s in samples if s.group == group]
+        if sel:
+            ax.scatter([max(s.disagreement_deg, 0.01) for s in sel], [max(s.error_deg, 0.01) for s in sel],
+                       c=color, marker=marker, s=22, alpha=0.8, label=f"{group} ({len(sel)})")
+    lim = [0.01, 200.0]
+    ax.plot(lim, lim, color="k", lw=0.8, ls=":", label="error = disagreement")
+    ax.axvline(AMBIGUOUS_POSES_DEG, color="tab:red", lw=0.8, ls="--", label="ambiguous above (ties)")
+    ax.set(xscale="log", yscale="log", xlim=lim, ylim=lim, xlabel="pose disagreement, cue vs self-calibrated (deg)",
+           ylabel="actual max rel-rot error of ours (deg)")
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(True, which="major", alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="pose_ambiguity", description=__doc__.splitlines()[0])
+    ap.add_argument("json", nargs="+", type=Path, help="bench_pose_error --json files")
+    ap.add_argument("--out", type=Path, default=None, help="write OUT.md, OUT.json and OUT.png")
+    args = ap.parse_args(argv)
+    samples = [s for p in args.json for s in samples_from_runs(json.loads(p.read_text()).get("runs", []))]
+    text = markdown(samples)
+    print(text)
+    if args.out is not None:
+        out = args.out
+        out.with_suffix(".md").write_text("### Pose disagreement against the pose error\n\n" + text)
+        out.with_suffix(".json").write_text(json.dumps(
+            {"summary": flag_summary(samples), "bands": band_table(samples),
+             "samples": [asdict(s) | {"group": s.group} for s in samples]}, indent=1))
+        plot(samples, out.with_suffix(".png"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,49 @@
+"""pipelines.pose_ambiguity: the pose disagreement of the self-calibration check against the error."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pipelines import pose_ambiguity as pa
+
+
+def _run(d, err, stat, decision="kept", thr=16.27, amb=None, row="ours-calib"):
+    amb = (abs(stat) <= thr and d > 1.0) if amb is None else amb
+    return {"row": row, "setting": "scene 3 views", "seed": 0, "max_rel_rot_deg": err, "registered": 3, "n_views": 3,
+            "self_calibration": {"decision": decision, "statistic": stat, "chi2_threshold": thr,
+                                 "pose_disagreement": {"max_rel_rot_deg": d, "ambiguous": amb, "per_view_deg": {}}}}
+
+
+RUNS = [_run(0.2, 0.3, 0.5), _run(0.3, 2.0, 1.0), _run(4.5, 3.2, 0.8), _run(8.0, 17.0, -10.0),
+        _run(12.0, 6.0, -900.0), _run(2.0, 0.3, 120.0, "replaced"),
+        _run(3.0, 1.0, 0.1, row="ours-gt"),  # not a cue run
+        {"row": "ours-calib", "max_rel_rot_deg": 1.0, "self_calibration": {"decision": "not run"}}]
+
+
+def test_samples_groups_and_bands():
+    s = pa.samples_from_runs(RUNS)
+    assert len(s) == 6
+    assert [x.group for x in s] == ["tie", "tie", "tie", "tie", "cue clearly better", "replaced"]
+    rows = {(r["group"], r["from_deg"]): r for r in pa.band_table(s)}
+    assert rows[("tie", 0.0)]["runs"] == 2 and rows[("tie", 0.0)]["median_error_deg"] == pytest.approx(1.15)
+    assert rows[("tie", 0.0)]["share_wrong"] == pytest.approx(0.5)
+    assert rows[("tie", 2.0)]["worst_error_deg"] == pytest.approx(3.2)
+    assert rows[("tie", 5.0)]["to_deg"] is None and rows[("tie", 5.0)]["runs"] == 1
+    assert rows[("cue clearly better", 5.0)]["runs"] == 1 and rows[("replaced", 2.0)]["runs"] == 1
+    summary = pa.flag_summary(s)
+    # flagged: the two ties above 1 deg, both wrong; wrong ties: 3 (2.0, 3.2, 17.0), 2 of them flagged
+    assert (summary["flagged"], summary["flagged_wrong"]) == (2, 2)
+    assert (summary["ties"], summary["ties_wrong"], summary["ties_wrong_flagged"]) == (4, 3, 2)
+
+
+def test_main_writes_table_plot_and_samples(tmp_path):
+    src = tmp_path / "suite.json"
+    src.write_text(json.dumps({"runs": RUNS}))
+    assert pa.main([str(src), "--out", str(tmp_path / "amb")]) == 0
+    text = (tmp_path / "amb.md").read_text()
+    assert "Flagged ambiguous" in text and "| tie | 0-0.5 | 2 | 1.15 |" in text
+    doc = json.loads((tmp_path / "amb.json").read_text())
+    assert doc["summary"]["flagged"] == 2 and len(doc["samples"]) == 6
+    assert (tmp_path / "amb.png").stat().st_size > 10_000
