@@ -90,6 +90,7 @@ def run_ours(scene_dir: Path, work: Path, row: str, max_side: int, quiet: bool, 
                  "self_calibration": result.info.get("self_calibration"),
                  "selection_tests": [{k: t[k] for k in ("larger", "views", "df", "statistic", "chi2_threshold",
                                                         "accepted")} for t in sel.get("tests", [])],
+                 "selection_pose_disagreement": sel.get("pose_disagreement"),
                  "before_refinement": dict(zip(result.names, result.info.get("aligned_cam_to_world", [])))}
 
 

@@ -327,3 +327,47 @@ def relative_distance_error(
 ) -> float:
     """Median relative distance error (a fraction; see `relative_distance_report`)."""
     return relative_distance_report(points_est, points_gt, n_pairs=n_pairs, seed=seed).median
+
+
+#: disagreement (deg, max relative rotation) of two models the test cannot separate above which
+#: the poses are reported as ambiguous (`PoseDisagreement.ambiguous`; recon.self_calibration and
+#: recon.model_selection): the pose suite's accuracy target for the centred protocol
+AMBIGUOUS_POSES_DEG = 1.0
+
+
+@dataclass
+class PoseDisagreement:
+    """How far apart the poses of two models adjusted on the same tracks are (the intrinsic cue
+    held, and a self-calibrated model): max_rel_rot_deg over every pair of the views in both (the
+    angle between the two relative rotations; gauge-free), per_view_deg the median over the pairs
+    with that view (a view whose every pair disagrees stands out). `ambiguous`: the test between
+    the two models separated neither, and they disagree by more than AMBIGUOUS_POSES_DEG - the
+    poses are then uncertain by about that angle, whichever model is kept."""
+
+    max_rel_rot_deg: float
+    per_view_deg: dict[int, float]
+    ambiguous: bool = False
+
+    def to_json(self, name) -> dict[str, Any]:
+        return {"max_rel_rot_deg": self.max_rel_rot_deg, "ambiguous": self.ambiguous,
+                "ambiguous_above_deg": AMBIGUOUS_POSES_DEG,
+                "per_view_deg": {name(k): v for k, v in self.per_view_deg.items()}}
+
+
+def pose_disagreement(a: Mapping[int, np.ndarray], b: Mapping[int, np.ndarray]) -> PoseDisagreement:
+    """Relative-rotation disagreement of two camera-to-world pose sets over the views in both."""
+    views = sorted(set(a) & set(b))
+    if len(views) < 2:
+        return PoseDisagreement(float("nan"), {})
+    errs = relative_rotation_errors([a[v] for v in views], [b[v] for v in views])
+    per_pair: dict[int, list[float]] = {v: [] for v in views}
+    for (i, j), e in zip(pair_indices(len(views)), errs):
+        per_pair[views[i]].append(float(e))
+        per_pair[views[j]].append(float(e))
+    return PoseDisagreement(float(np.max(errs)), {v: float(np.median(e)) for v, e in per_pair.items()})
+
+
+def poses_ambiguous(statistic: float, threshold: float, disagreement_deg: float) -> bool:
+    """The test separates neither model (|statistic| <= threshold: neither explains the tracks
+    clearly better) and their poses are more than AMBIGUOUS_POSES_DEG apart."""
+    return bool(abs(statistic) <= threshold and disagreement_deg > AMBIGUOUS_POSES_DEG)

@@ -62,6 +62,7 @@ import numpy as np
 
 from calib.camera import Intrinsics
 from calib.registry import base_source
+from recon.metrics import PoseDisagreement, pose_disagreement, poses_ambiguous
 from recon.refine import (
     RefineResult,
     _reprojection_errors,
@@ -130,6 +131,9 @@ class IntrinsicsSelection:
     tests: list[ModelTest]
     per_view: dict[int, dict[str, Any]]
     sigma_px: float = float("nan")
+    #: the cue's model against every cue focal length freed (the joint test's two fits): where that
+    #: test does not reject the cue, the tracks support both, and this is how far their poses differ
+    pose_disagreement: PoseDisagreement | None = None
 
     @property
     def refined(self) -> list[int]:
@@ -140,7 +144,8 @@ class IntrinsicsSelection:
         return {"model": self.model, "level": TEST_LEVEL, "residual_sigma_px": self.sigma_px,
                 "decisions": {str(k): v for k, v in self.decisions.items()},
                 "tests": [t.to_json() for t in self.tests],
-                "per_view": {str(k): v for k, v in self.per_view.items()}}
+                "per_view": {str(k): v for k, v in self.per_view.items()},
+                "pose_disagreement": None if self.pose_disagreement is None else self.pose_disagreement.to_json(str)}
 
 
 def chi2_threshold(df: int, level: float = TEST_LEVEL) -> float:
@@ -338,6 +343,7 @@ def select_intrinsics(
         raise ValueError("the adjustment with the cue fixed diverged (the guessed views' focal lengths ran off)")
     tests: list[ModelTest] = []
     best, freed, freed_pp = m0, [], False
+    disagreement = None
     if cue:
         # joint test: does freeing every cue view's focal length explain the tracks better?
         df_all = sum(_focal_df(intrinsics[v]) for v in cue)
@@ -346,6 +352,11 @@ def select_intrinsics(
         joint = _test(m0, m_all, cue, df_all, obs_view) if m_all is not None else None
         if joint is not None:
             tests.append(joint)
+            model_views = sorted({int(v) for v in obs_view})
+            disagreement = pose_disagreement({v: m0.cam_to_world[v] for v in model_views},
+                                             {v: m_all.cam_to_world[v] for v in model_views})
+            disagreement.ambiguous = (not joint.accepted
+                                      and poses_ambiguous(joint.statistic, joint.threshold, disagreement.max_rel_rot_deg))
         # forward selection, one view at a time (largest share of the joint drop first): freeing
         # all focal lengths together lets a common focal scale drift along the weakly constrained
         # focal/depth direction, so only views whose own test passes are freed; the others anchor
@@ -442,7 +453,7 @@ def select_intrinsics(
                     t.larger, t.smaller, t.views, t.statistic, t.df, TEST_LEVEL, t.threshold,
                     "free" if t.accepted else "keep")
     return IntrinsicsSelection(best.name, best.intrinsics, best.cam_to_world, best.points, tracks, decisions, tests,
-                               per_view, sigma)
+                               per_view, sigma, disagreement)
 
 
 def cue_suspects(candidates: dict[int, dict[str, dict[str, Any]]], sources: dict[int, str],

@@ -790,6 +790,14 @@ def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[In
     for t in report["tests"]:
         t["views"] = [views[k].name for k in t["views"]]
         t["per_view_statistic"] = {names[k]: v for k, v in t["per_view_statistic"].items()}
+    pd = sel.pose_disagreement
+    if pd is not None:
+        report["pose_disagreement"] = pd.to_json(lambda k: views[k].name)
+        if pd.ambiguous:
+            worst = sorted(pd.per_view_deg, key=lambda k: -pd.per_view_deg[k])
+            logger.warning("poses uncertain: the tracks do not reject the intrinsic cue, but they fit every focal length "
+                           "freed as well, with poses up to %.1f deg apart (views %s most)", pd.max_rel_rot_deg,
+                           ", ".join(views[k].name for k in worst[:2]))
     refined = sel.refined
     if refined:
         for k in refined:

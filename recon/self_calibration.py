@@ -45,6 +45,7 @@ import numpy as np
 
 from calib.camera import Intrinsics
 from recon.features import Features, TwoViewGeometry
+from recon.metrics import AMBIGUOUS_POSES_DEG, PoseDisagreement, pose_disagreement, poses_ambiguous  # noqa: F401
 from recon.model_selection import SIGMA_FLOOR_PX, TEST_LEVEL
 from recon.refine import _reprojection_errors, _run_ba, build_tracks, triangulate_tracks
 
@@ -62,52 +63,6 @@ START_MAX_ERROR_PX = 8.0
 #: tracks seen in at least three views, when there are this many, are the data both models are
 #: judged on (see `judged_tracks`)
 MIN_MULTI_VIEW_TRACKS = 30
-#: disagreement (deg, max relative rotation) of two models the test cannot separate above which
-#: the poses are reported as ambiguous (`PoseDisagreement.ambiguous`): the pose suite's accuracy
-#: target for the centred protocol
-AMBIGUOUS_POSES_DEG = 1.0
-
-
-@dataclass
-class PoseDisagreement:
-    """How far apart the cue's and the self-calibrated model's poses are, both adjusted on the
-    judged tracks: max_rel_rot_deg over every pair of the views both registered (the angle
-    between the two relative rotations; gauge-free), per_view_deg the median over the pairs
-    with that view (a view whose every pair disagrees stands out). `ambiguous`: the test could not separate the models (|statistic| <=
-    threshold) and they disagree by more than AMBIGUOUS_POSES_DEG - the poses are then uncertain
-    by about that angle, whichever model is kept."""
-
-    max_rel_rot_deg: float
-    per_view_deg: dict[int, float]
-    ambiguous: bool = False
-
-    def to_json(self, name) -> dict[str, Any]:
-        return {"max_rel_rot_deg": self.max_rel_rot_deg, "ambiguous": self.ambiguous,
-                "ambiguous_above_deg": AMBIGUOUS_POSES_DEG,
-                "per_view_deg": {name(k): v for k, v in self.per_view_deg.items()}}
-
-
-def pose_disagreement(a: Mapping[int, np.ndarray], b: Mapping[int, np.ndarray]) -> PoseDisagreement:
-    """Relative-rotation disagreement of two camera-to-world pose sets over the views in both."""
-    from recon.metrics import pair_indices, relative_rotation_errors
-
-    views = sorted(set(a) & set(b))
-    if len(views) < 2:
-        return PoseDisagreement(float("nan"), {})
-    errs = relative_rotation_errors([a[v] for v in views], [b[v] for v in views])
-    per_pair: dict[int, list[float]] = {v: [] for v in views}
-    for (i, j), e in zip(pair_indices(len(views)), errs):
-        per_pair[views[i]].append(float(e))
-        per_pair[views[j]].append(float(e))
-    return PoseDisagreement(float(np.max(errs)), {v: float(np.median(e)) for v, e in per_pair.items()})
-
-
-def poses_ambiguous(statistic: float, threshold: float, disagreement_deg: float) -> bool:
-    """The test separates neither model (|statistic| <= threshold: neither explains the tracks
-    clearly better) and their poses are more than AMBIGUOUS_POSES_DEG apart."""
-    return bool(abs(statistic) <= threshold and disagreement_deg > AMBIGUOUS_POSES_DEG)
-
-
 @dataclass
 class SelfCalibrationCheck:
     """Outcome of `compare_with_self_calibration`. decision: "kept" (the cue explains the tracks
