@@ -1,13 +1,17 @@
 """Does the pose disagreement predict the pose error? (`python -m pipelines.pose_ambiguity SUITE.json`)
 
-`recon.self_calibration` adjusts two models on the same tracks - the cue's (intrinsics held) and
-the self-calibrated one - and reports how far their relative rotations are apart
-(`pose_disagreement`). Where its test separates neither model (|statistic| <= threshold) the
-tracks support both, so the disagreement is the uncertainty the data leave in the poses, and the
-pipeline warns above `AMBIGUOUS_POSES_DEG` ("poses uncertain"). This script reads the ours-calib
-rows of a `bench_pose_error --json` file (any suite) and sets each run's disagreement against its
-actual max relative-rotation error, per decision of the test: a table by disagreement band, a
-scatter plot (PNG) and the samples (JSON).
+Two stages compare the cue's model (intrinsics held) with a self-calibrated one on the same
+tracks and report how far their relative rotations are apart (`pose_disagreement`):
+- "comparison": `recon.self_calibration`, against pycolmap's self-calibrating SfM (runs only where
+  pycolmap registers the views);
+- "selection": `recon.model_selection`'s joint test, against every cue focal length freed from the
+  cue's solution (any number of views).
+Where the test separates neither model the tracks support both, so the disagreement is the
+uncertainty the data leave in the poses, and the pipeline warns above `AMBIGUOUS_POSES_DEG`
+("poses uncertain"). This script reads the ours-calib rows of `bench_pose_error --json` files (any
+suite) and sets each run's disagreement against its actual max relative-rotation error, per stage
+and outcome of the test: a table by disagreement band, a scatter plot per stage (PNG) and the
+samples (JSON).
 """
 
 from __future__ import annotations
@@ -36,38 +40,46 @@ class DisagreementSample:
     error_deg: float  # max relative-rotation error of the output, over the registered views
     statistic: float
     threshold: float
-    decision: str  # of the comparison: kept / replaced
+    decision: str  # comparison: kept / replaced; selection: kept / freed
     ambiguous: bool
     all_registered: bool
+    stage: str = "comparison"  # or "selection"
 
     @property
     def group(self) -> str:
-        if self.decision == "replaced":
-            return "replaced"
+        if self.decision in ("replaced", "freed"):
+            return "replaced" if self.stage == "comparison" else "cue rejected"
         return "tie" if abs(self.statistic) <= self.threshold else "cue clearly better"
 
 
-def samples_from_runs(runs: Sequence[dict[str, Any]]) -> list[DisagreementSample]:
-    """One sample per ours-calib run whose comparison adjusted both models."""
+def samples_from_runs(runs: Sequence[dict[str, Any]], stage: str = "comparison") -> list[DisagreementSample]:
+    """One sample per ours-calib run whose `stage` adjusted both models."""
     out = []
     for r in runs:
-        sc = r.get("self_calibration") or {}
-        pd = sc.get("pose_disagreement")
-        if r.get("row") != "ours-calib" or not pd or r.get("max_rel_rot_deg") is None:
+        if r.get("row") != "ours-calib" or r.get("max_rel_rot_deg") is None:
             continue
-        if not np.isfinite(pd.get("max_rel_rot_deg", float("nan"))):
+        if stage == "comparison":
+            test = r.get("self_calibration") or {}
+            pd = test.get("pose_disagreement")
+            decision = test.get("decision", "")
+        else:
+            pd = r.get("selection_pose_disagreement")
+            tests = r.get("selection_tests") or []
+            test = tests[0] if tests else {}
+            decision = "freed" if test.get("accepted") else "kept"
+        if not pd or not np.isfinite(pd.get("max_rel_rot_deg", float("nan"))) or "statistic" not in test:
             continue
         name = f"{r.get('setting', r.get('dataset'))} seed {r.get('seed')}"
         out.append(DisagreementSample(name, float(pd["max_rel_rot_deg"]), float(r["max_rel_rot_deg"]),
-                                      float(sc["statistic"]), float(sc["chi2_threshold"]), sc["decision"],
-                                      bool(pd.get("ambiguous")), r.get("registered") == r.get("n_views")))
+                                      float(test["statistic"]), float(test["chi2_threshold"]), decision,
+                                      bool(pd.get("ambiguous")), r.get("registered") == r.get("n_views"), stage))
     return out
 
 
 def band_table(samples: Sequence[DisagreementSample]) -> list[dict[str, Any]]:
     """Per group and disagreement band: runs, median and worst error, share above WRONG_DEG."""
     rows = []
-    for group in ("tie", "cue clearly better", "replaced"):
+    for group in ("tie", "cue clearly better", "replaced", "cue rejected"):
         sel = [s for s in samples if s.group == group]
         for lo, hi in zip(BANDS[:-1], BANDS[1:]):
             e = np.array([s.error_deg for s in sel if lo <= s.disagreement_deg < hi])
@@ -113,7 +125,8 @@ def plot(samples: Sequence[DisagreementSample], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.8))
-    styles = {"tie": ("tab:blue", "o"), "cue clearly better": ("tab:grey", "s"), "replaced": ("tab:orange", "^")}
+    styles = {"tie": ("tab:blue", "o"), "cue clearly better": ("tab:grey", "s"), "replaced": ("tab:orange", "^"),
+              "cue rejected": ("tab:orange", "^")}
     for group, (color, marker) in styles.items():
         sel = [s for s in samples if s.group == group]
         if sel:
@@ -122,8 +135,10 @@ def plot(samples: Sequence[DisagreementSample], path: Path) -> Path:
     lim = [0.01, 200.0]
     ax.plot(lim, lim, color="k", lw=0.8, ls=":", label="error = disagreement")
     ax.axvline(AMBIGUOUS_POSES_DEG, color="tab:red", lw=0.8, ls="--", label="ambiguous above (ties)")
+    stage = samples[0].stage if samples else "comparison"
     ax.set(xscale="log", yscale="log", xlim=lim, ylim=lim, xlabel="pose disagreement, cue vs self-calibrated (deg)",
-           ylabel="actual max rel-rot error of ours (deg)")
+           ylabel="actual max rel-rot error of ours (deg)",
+           title="vs pycolmap's self-calibrated SfM" if stage == "comparison" else "vs every focal length freed")
     ax.legend(fontsize=8, loc="upper left")
     ax.grid(True, which="major", alpha=0.3)
     fig.tight_layout()
@@ -136,18 +151,23 @@ def plot(samples: Sequence[DisagreementSample], path: Path) -> Path:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="pose_ambiguity", description=__doc__.splitlines()[0])
     ap.add_argument("json", nargs="+", type=Path, help="bench_pose_error --json files")
-    ap.add_argument("--out", type=Path, default=None, help="write OUT.md, OUT.json and OUT.png")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="write OUT.md, OUT.json, OUT.png (comparison) and OUT_selection.png")
     args = ap.parse_args(argv)
-    samples = [s for p in args.json for s in samples_from_runs(json.loads(p.read_text()).get("runs", []))]
-    text = markdown(samples)
+    runs = [r for p in args.json for r in json.loads(p.read_text()).get("runs", [])]
+    stages = {stage: samples_from_runs(runs, stage) for stage in ("comparison", "selection")}
+    titles = {"comparison": "against pycolmap's self-calibrating SfM (recon.self_calibration)",
+              "selection": "against every focal length freed (recon.model_selection's joint test)"}
+    text = "".join(f"#### {titles[st]}\n\n{markdown(s)}\n" for st, s in stages.items() if s)
     print(text)
     if args.out is not None:
         out = args.out
         out.with_suffix(".md").write_text("### Pose disagreement against the pose error\n\n" + text)
         out.with_suffix(".json").write_text(json.dumps(
-            {"summary": flag_summary(samples), "bands": band_table(samples),
-             "samples": [asdict(s) | {"group": s.group} for s in samples]}, indent=1))
-        plot(samples, out.with_suffix(".png"))
+            {st: {"summary": flag_summary(s), "bands": band_table(s),
+                  "samples": [asdict(x) | {"group": x.group} for x in s]} for st, s in stages.items()}, indent=1))
+        plot(stages["comparison"], out.with_suffix(".png"))
+        plot(stages["selection"], out.with_name(out.name + "_selection.png"))
     return 0
 
 

@@ -65,6 +65,11 @@ def test_correct_intrinsics_are_kept(seed):
     assert all(t.accepted for t in sel.tests if t.smaller.startswith("principal points centred"))
     assert [sel.intrinsics[k].fx for k in range(5)] == [c.fx for c in cams]
     assert sel.sigma_px == pytest.approx(0.3, rel=0.15)  # the synthetic noise per coordinate
+    # the cue's poses and those with every focal length free: the same up to what the common drift
+    # of five free focal lengths along focal/depth turns them (0.33 deg in seed 0), not ambiguous
+    assert sel.pose_disagreement.max_rel_rot_deg < 0.5 and not sel.pose_disagreement.ambiguous
+    assert set(sel.pose_disagreement.per_view_deg) == set(range(5))
+    assert sel.to_json()["pose_disagreement"]["max_rel_rot_deg"] == sel.pose_disagreement.max_rel_rot_deg
 
 
 def test_a_15_percent_wrong_focal_is_detected_and_fixed():
@@ -84,6 +89,9 @@ def test_a_15_percent_wrong_focal_is_detected_and_fixed():
     after = pose_error_report(sel.cam_to_world, poses)
     assert after.max_rel_rot_deg < 0.12 and after.max_rel_rot_deg < 0.3 * before.max_rel_rot_deg
     assert sel.per_view[2]["focal_change"] == pytest.approx(1 / 0.85 - 1, abs=0.015)
+    # the wrong focal bends the cue's poses away from the freed model's, but the joint test rejected
+    # the cue: a detected error, not an ambiguity
+    assert sel.pose_disagreement.max_rel_rot_deg > 0.2 and not sel.pose_disagreement.ambiguous
 
 
 def test_suspect_views_are_tested_on_their_own():

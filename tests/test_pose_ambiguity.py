@@ -45,5 +45,16 @@ def test_main_writes_table_plot_and_samples(tmp_path):
     text = (tmp_path / "amb.md").read_text()
     assert "Flagged ambiguous" in text and "| tie | 0-0.5 | 2 | 1.15 |" in text
     doc = json.loads((tmp_path / "amb.json").read_text())
-    assert doc["summary"]["flagged"] == 2 and len(doc["samples"]) == 6
-    assert (tmp_path / "amb.png").stat().st_size > 10_000
+    assert doc["comparison"]["summary"]["flagged"] == 2 and len(doc["comparison"]["samples"]) == 6
+    assert doc["selection"]["samples"] == []  # no run carries the model selection's disagreement
+    assert (tmp_path / "amb.png").stat().st_size > 10_000 and (tmp_path / "amb_selection.png").is_file()
+
+
+def test_the_model_selection_stage_groups_by_its_joint_test():
+    runs = [{"row": "ours-calib", "setting": "s", "seed": 1, "max_rel_rot_deg": e, "registered": 2, "n_views": 2,
+             "selection_tests": [{"statistic": st, "chi2_threshold": 13.8, "accepted": st > 13.8}],
+             "selection_pose_disagreement": {"max_rel_rot_deg": d, "ambiguous": st <= 13.8 and d > 1.0}}
+            for e, st, d in ((26.7, 2.0, 5.4), (0.2, 1.0, 0.1), (1.0, 90.0, 3.0))]
+    s = pa.samples_from_runs(runs, "selection")
+    assert [x.group for x in s] == ["tie", "tie", "cue rejected"] and [x.ambiguous for x in s] == [True, False, False]
+    assert pa.samples_from_runs(runs, "comparison") == []
