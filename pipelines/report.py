@@ -266,6 +266,10 @@ def _intrinsics_lines(rep: dict[str, Any]) -> list[str]:
     sel = (rep.get("refinement") or {}).get("intrinsics_selection") or {}
     if sel.get("decisions"):
         lines.append("- intrinsics: " + ", ".join(f"{n} {d}" for n, d in sel["decisions"].items()))
+    spd = sel.get("pose_disagreement")
+    if spd and spd.get("ambiguous"):
+        lines.append(f"- AMBIGUOUS poses: the tracks do not reject the cue, but they fit every focal length freed as well, "
+                     f"with poses up to {spd['max_rel_rot_deg']:.2f} deg apart")
     sc = rep.get("self_calibration")
     if sc:
         lines.append(f"- self-calibrated alternative: {sc['decision']} ({sc['reason']}"

@@ -271,3 +271,9 @@ def test_the_report_says_when_the_poses_are_ambiguous():
     assert "AMBIGUOUS" not in _intrinsics_lines({"self_calibration": check})[-1]
     check["pose_disagreement"] = None  # the comparison did not get as far as both adjustments
     assert not any("differ" in line for line in _intrinsics_lines({"self_calibration": check}))
+    # the model selection's joint test: said only when ambiguous
+    sel = {"decisions": {"a.png": "kept"}, "pose_disagreement": {"max_rel_rot_deg": 5.4, "ambiguous": True}}
+    lines = _intrinsics_lines({"refinement": {"intrinsics_selection": sel}})
+    assert lines[1].startswith("- AMBIGUOUS poses") and "5.40 deg" in lines[1]
+    sel["pose_disagreement"]["ambiguous"] = False
+    assert len(_intrinsics_lines({"refinement": {"intrinsics_selection": sel}})) == 1
