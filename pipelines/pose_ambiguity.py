@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from recon.self_calibration import AMBIGUOUS_POSES_DEG
+from recon.metrics import AMBIGUOUS_POSES_DEG
 
 #: disagreement bands of the table (deg)
 BANDS = (0.0, 0.5, 1.0, 2.0, 5.0, float("inf"))
@@ -103,7 +103,7 @@ def flag_summary(samples: Sequence[DisagreementSample]) -> dict[str, Any]:
 
 def markdown(samples: Sequence[DisagreementSample]) -> str:
     s = flag_summary(samples)
-    lines = [f"{len(samples)} runs whose comparison adjusted both models. Flagged ambiguous (tie and "
+    lines = [f"{len(samples)} runs whose test adjusted both models. Flagged ambiguous (tie and "
              f"disagreement > {AMBIGUOUS_POSES_DEG:g} deg): {s['flagged']}, of which {s['flagged_wrong']} are more "
              f"than {WRONG_DEG:g} deg off. Ties more than {WRONG_DEG:g} deg off: {s['ties_wrong']} of {s['ties']}, "
              f"{s['ties_wrong_flagged']} of them flagged.", "",

@@ -348,6 +348,10 @@ class PoseDisagreement:
     per_view_deg: dict[int, float]
     ambiguous: bool = False
 
+    def most_disagreeing(self, n: int = 2) -> list[int]:
+        """The n views with the largest per-view disagreement, largest first."""
+        return sorted(self.per_view_deg, key=lambda k: -self.per_view_deg[k])[:n]
+
     def to_json(self, name) -> dict[str, Any]:
         return {"max_rel_rot_deg": self.max_rel_rot_deg, "ambiguous": self.ambiguous,
                 "ambiguous_above_deg": AMBIGUOUS_POSES_DEG,

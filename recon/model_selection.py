@@ -355,8 +355,7 @@ def select_intrinsics(
             model_views = sorted({int(v) for v in obs_view})
             disagreement = pose_disagreement({v: m0.cam_to_world[v] for v in model_views},
                                              {v: m_all.cam_to_world[v] for v in model_views})
-            disagreement.ambiguous = (not joint.accepted
-                                      and poses_ambiguous(joint.statistic, joint.threshold, disagreement.max_rel_rot_deg))
+            disagreement.ambiguous = poses_ambiguous(joint.statistic, joint.threshold, disagreement.max_rel_rot_deg)
         # forward selection, one view at a time (largest share of the joint drop first): freeing
         # all focal lengths together lets a common focal scale drift along the weakly constrained
         # focal/depth direction, so only views whose own test passes are freed; the others anchor

@@ -741,12 +741,12 @@ def _self_calibration_stage(views: list[InputView], work, pm, res, feat_cams: li
     check = compare_with_self_calibration(pm.features, pm.raw_matches, recon_idx, cams, res.cam_to_world,
                                           [w.image for w in work], tested, seed=opts.seed, peer=peer)
     timings["self_calibration_s"] = time.perf_counter() - t0
-    if check.poses is not None and check.poses.ambiguous and not check.replaced:
-        worst = sorted(check.poses.per_view_deg, key=lambda k: -check.poses.per_view_deg[k])
+    if check.poses is not None and check.poses.ambiguous:  # (never when replaced: the test separated them)
         logger.warning("poses uncertain: the tracks fit the cue's reconstruction and the self-calibrated one equally "
                        "well (statistic %.1f within +-%.1f), and their relative rotations differ by up to %.1f deg "
                        "(views %s most); a cue error the residuals cannot see is possible", check.statistic,
-                       check.threshold, check.poses.max_rel_rot_deg, ", ".join(views[k].name for k in worst[:2]))
+                       check.threshold, check.poses.max_rel_rot_deg,
+                       ", ".join(views[k].name for k in check.poses.most_disagreeing()))
     return check
 
 
@@ -794,10 +794,9 @@ def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[In
     if pd is not None:
         report["pose_disagreement"] = pd.to_json(lambda k: views[k].name)
         if pd.ambiguous:
-            worst = sorted(pd.per_view_deg, key=lambda k: -pd.per_view_deg[k])
             logger.warning("poses uncertain: the tracks do not reject the intrinsic cue, but they fit every focal length "
                            "freed as well, with poses up to %.1f deg apart (views %s most)", pd.max_rel_rot_deg,
-                           ", ".join(views[k].name for k in worst[:2]))
+                           ", ".join(views[k].name for k in pd.most_disagreeing()))
     refined = sel.refined
     if refined:
         for k in refined:

@@ -45,7 +45,7 @@ import numpy as np
 
 from calib.camera import Intrinsics
 from recon.features import Features, TwoViewGeometry
-from recon.metrics import AMBIGUOUS_POSES_DEG, PoseDisagreement, pose_disagreement, poses_ambiguous  # noqa: F401
+from recon.metrics import PoseDisagreement, pose_disagreement, poses_ambiguous
 from recon.model_selection import SIGMA_FLOOR_PX, TEST_LEVEL
 from recon.refine import _reprojection_errors, _run_ba, build_tracks, triangulate_tracks
 

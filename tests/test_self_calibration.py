@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from calib.camera import Intrinsics
+from recon import metrics
 from recon import self_calibration as sc
 from recon.features import Features
 from recon.metrics import pose_error_report
@@ -119,25 +120,26 @@ def test_pose_disagreement_is_the_worst_relative_rotation_difference():
     G[:3, :3] = Rotation.from_rotvec([0.3, -1.0, 0.2]).as_matrix()
     G[:3, 3] = [5.0, 1.0, -2.0]
     b = {k: G @ T for k, T in a.items()}
-    same = sc.pose_disagreement(a, b)
+    same = metrics.pose_disagreement(a, b)
     assert same.max_rel_rot_deg == pytest.approx(0.0, abs=1e-6)
     # view 2 turned by 3 deg in its own frame: every pair with view 2 is 3 deg off, the others 0
     b[2] = b[2].copy()
     b[2][:3, :3] = b[2][:3, :3] @ Rotation.from_rotvec(np.radians(3.0) * np.array([0.0, 1.0, 0.0])).as_matrix()
-    d = sc.pose_disagreement(a, {**b, 7: np.eye(4)})  # a view in one set only is ignored
+    d = metrics.pose_disagreement(a, {**b, 7: np.eye(4)})  # a view in one set only is ignored
     assert d.max_rel_rot_deg == pytest.approx(3.0, abs=1e-9)
     # median over each view's pairs: view 2's three pairs are 3 deg off, the others' one of three
     assert d.per_view_deg == pytest.approx({0: 0.0, 1: 0.0, 2: 3.0, 3: 0.0}, abs=1e-9)
-    assert sc.pose_disagreement({0: a[0]}, b).per_view_deg == {}
+    assert d.most_disagreeing(1) == [2]
+    assert metrics.pose_disagreement({0: a[0]}, b).per_view_deg == {}
 
 
 def test_poses_are_ambiguous_only_where_the_test_separates_neither_model():
     thr = 16.27
-    assert sc.poses_ambiguous(0.8, thr, 4.5)  # equal fit, 4.5 deg apart
-    assert sc.poses_ambiguous(-thr, thr, 1.01)
-    assert not sc.poses_ambiguous(0.8, thr, sc.AMBIGUOUS_POSES_DEG)  # close enough
-    assert not sc.poses_ambiguous(thr + 0.1, thr, 20.0)  # the alternative is clearly better (replaced)
-    assert not sc.poses_ambiguous(-900.0, thr, 14.0)  # the cue is clearly better: the alternative is wrong
+    assert metrics.poses_ambiguous(0.8, thr, 4.5)  # equal fit, 4.5 deg apart
+    assert metrics.poses_ambiguous(-thr, thr, 1.01)
+    assert not metrics.poses_ambiguous(0.8, thr, metrics.AMBIGUOUS_POSES_DEG)  # close enough
+    assert not metrics.poses_ambiguous(thr + 0.1, thr, 20.0)  # the alternative is clearly better (replaced)
+    assert not metrics.poses_ambiguous(-900.0, thr, 14.0)  # the cue is clearly better: the alternative is wrong
 
 
 def test_the_check_is_not_run_without_a_questioned_view_or_a_full_peer(monkeypatch):
