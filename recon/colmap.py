@@ -145,7 +145,7 @@ def run_pycolmap_sfm(
     work_dir: str | Path | None = None,
     max_image_size: int = 1600,
     max_num_features: int = 8192,
-    num_threads: int = -1,
+    num_threads: int = 1,
     seed: int = 0,
     mapping_threads: int | None = None,
 ) -> PycolmapResult:
@@ -156,7 +156,12 @@ def run_pycolmap_sfm(
     are written as PINHOLE cameras with a prior focal length and held FIXED during mapping
     (focal, principal point and extra parameters are not refined), so pycolmap uses them exactly.
     num_threads: extraction and matching (-1: all cores); mapping_threads: the incremental
-    mapping, default the same (1 makes the mapping deterministic).
+    mapping, default the same. One thread (the default) makes the result repeat exactly: with
+    several, pycolmap's matching verifies each pair with whichever thread's random generator is
+    free, so the verified matches, and with them the model, change from run to run (castle-P19,
+    5 centred views at 768 px: one run in three registered 3 views instead of 5), and the threaded
+    extraction moves the camera-to-world entries by up to 5e-4 as well. -1 is faster and not
+    repeatable.
     Images whose names collide are linked into a temporary folder under unique names.
     """
     import pycolmap

@@ -157,9 +157,10 @@ def self_calibrated_peer(images: Sequence[np.ndarray], seed: int = 0) -> tuple[d
             cv2.imwrite(str(path), cv2.cvtColor(arr, cv2.COLOR_RGB2BGR))
             paths.append(path)
         side = max(max(np.asarray(i).shape[:2]) for i in images)
-        # mapping on one thread: the same images give the same alternative every time
+        # one thread throughout (run_pycolmap_sfm's default): the same images give the same
+        # alternative every time
         res = run_pycolmap_sfm(paths, camera_mode="per_image", work_dir=Path(tmp) / "work", max_image_size=side,
-                               num_threads=-1, mapping_threads=1, seed=seed)
+                               num_threads=1, seed=seed)
     index = {p.name: k for k, p in enumerate(paths)}
     return ({index[n]: T for n, T in res.cam_to_world.items()},
             {index[n]: c for n, c in res.intrinsics.items()}, res.seconds)

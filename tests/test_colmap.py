@@ -102,6 +102,39 @@ def test_pycolmap_sfm_with_fixed_known_intrinsics(tmp_path):
     assert res.to_json()["registered"] == reg
 
 
+def _same_result(a, b) -> bool:
+    return (a.registered == b.registered
+            and all(np.array_equal(a.cam_to_world[n], b.cam_to_world[n]) for n in a.registered)
+            and all(a.intrinsics[n].to_dict() == b.intrinsics[n].to_dict() for n in a.registered))
+
+
+def test_pycolmap_sfm_repeats_exactly(tmp_path):
+    """With the default single thread, the self-calibrating SfM gives bit-identical cameras twice."""
+    scene = write_scene(tmp_path / "scene", n=4, with_gt=True)
+    paths = sorted((scene / "images").glob("*.png"))
+    first = run_pycolmap_sfm(paths, max_image_size=320)
+    if not first.ok:
+        pytest.skip(f"pycolmap did not reconstruct the tiny synthetic scene: {first.message}")
+    assert _same_result(first, run_pycolmap_sfm(paths, max_image_size=320))
+
+
+@pytest.mark.slow
+def test_pycolmap_sfm_repeats_exactly_where_threads_made_it_vary(shared_datasets, tmp_path):
+    """castle-P19, 5 consecutive centred views, seed 3 at 768 px (the default suite's run): with
+    extraction and matching on every core, one run in three registered 3 views instead of 5 here;
+    on one thread three runs give the same cameras to the bit."""
+    from pipelines.bench_common import select_views
+    from pipelines.datasets import load_dataset, zoom_dataset
+
+    base = load_dataset("castle")
+    idx = select_views(len(base.views), 5, None, 3, 1)
+    ds = zoom_dataset(base, tmp_path / "zoomed", mode="centre", seed=3, views=idx, max_side=768)
+    paths = [v.path for v in ds.views]
+    runs = [run_pycolmap_sfm(paths, max_image_size=768) for _ in range(3)]
+    assert len(runs[0].registered) == 5
+    assert all(_same_result(runs[0], r) for r in runs[1:])
+
+
 def test_pycolmap_sfm_argument_checks(tmp_path):
     with pytest.raises(ValueError, match="camera_mode"):
         run_pycolmap_sfm([tmp_path / "a.png"], camera_mode="weird")
