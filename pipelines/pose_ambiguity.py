@@ -27,6 +27,10 @@ import numpy as np
 
 from recon.metrics import AMBIGUOUS_POSES_DEG
 
+#: what each stage compares the cue's model with (the markdown's headings and the plots' titles)
+STAGE_TITLES = {"comparison": "against pycolmap's self-calibrating SfM (recon.self_calibration)",
+                "selection": "against every focal length freed (recon.model_selection's joint test)"}
+
 #: disagreement bands of the table (deg)
 BANDS = (0.0, 0.5, 1.0, 2.0, 5.0, float("inf"))
 #: error (deg) above which a run counts as wrong in the table
@@ -118,7 +122,7 @@ def markdown(samples: Sequence[DisagreementSample]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(samples: Sequence[DisagreementSample], path: Path) -> Path:
+def plot(samples: Sequence[DisagreementSample], path: Path, stage: str = "comparison") -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -135,10 +139,9 @@ def plot(samples: Sequence[DisagreementSample], path: Path) -> Path:
     lim = [0.01, 200.0]
     ax.plot(lim, lim, color="k", lw=0.8, ls=":", label="error = disagreement")
     ax.axvline(AMBIGUOUS_POSES_DEG, color="tab:red", lw=0.8, ls="--", label="ambiguous above (ties)")
-    stage = samples[0].stage if samples else "comparison"
     ax.set(xscale="log", yscale="log", xlim=lim, ylim=lim, xlabel="pose disagreement, cue vs self-calibrated (deg)",
-           ylabel="actual max rel-rot error of ours (deg)",
-           title="vs pycolmap's self-calibrated SfM" if stage == "comparison" else "vs every focal length freed")
+           ylabel="actual max rel-rot error of ours (deg)")
+    ax.set_title(STAGE_TITLES[stage], fontsize=9)
     ax.legend(fontsize=8, loc="upper left")
     ax.grid(True, which="major", alpha=0.3)
     fig.tight_layout()
@@ -155,10 +158,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="write OUT.md, OUT.json, OUT.png (comparison) and OUT_selection.png")
     args = ap.parse_args(argv)
     runs = [r for p in args.json for r in json.loads(p.read_text()).get("runs", [])]
-    stages = {stage: samples_from_runs(runs, stage) for stage in ("comparison", "selection")}
-    titles = {"comparison": "against pycolmap's self-calibrating SfM (recon.self_calibration)",
-              "selection": "against every focal length freed (recon.model_selection's joint test)"}
-    text = "".join(f"#### {titles[st]}\n\n{markdown(s)}\n" for st, s in stages.items() if s)
+    stages = {stage: samples_from_runs(runs, stage) for stage in STAGE_TITLES}
+    text = "".join(f"#### {STAGE_TITLES[st]}\n\n{markdown(s)}\n" for st, s in stages.items() if s)
     print(text)
     if args.out is not None:
         out = args.out
@@ -166,8 +167,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         out.with_suffix(".json").write_text(json.dumps(
             {st: {"summary": flag_summary(s), "bands": band_table(s),
                   "samples": [asdict(x) | {"group": x.group} for x in s]} for st, s in stages.items()}, indent=1))
-        plot(stages["comparison"], out.with_suffix(".png"))
-        plot(stages["selection"], out.with_name(out.name + "_selection.png"))
+        plot(stages["comparison"], out.with_suffix(".png"), "comparison")
+        plot(stages["selection"], out.with_name(out.name + "_selection.png"), "selection")
     return 0
 
 
