@@ -884,8 +884,15 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     info = {"aligned_cam_to_world": aligned, "cue_intrinsics": cue}
     if ref.self_calibration is not None:
         info["self_calibration"] = ref.self_calibration.to_json({k: views[k].name for k in recon_idx})
+        info["self_calibration_poses"] = _named_poses(views, ref.self_calibration)
     return Reconstruction(views, recon_idx, list(scene_out.cam_to_world), scene_out, pm, ref.result, skipped,
                           list(pairs), timings, align_images, info=info)
+
+
+def _named_poses(views: list[InputView], check) -> dict[str, dict[str, np.ndarray]]:
+    """The self-calibrated comparison's pose sets ({"cue"|"self-calibrated"|"peer": {name: cam-to-world}}),
+    for the benchmarks: the error of each beside the final one says which model the data favoured."""
+    return {label: {views[k].name: T for k, T in poses.items()} for label, poses in check.compared_poses.items()}
 
 
 def _cue_record(views: list[InputView], idx: Sequence[int]) -> dict[str, dict[str, Any]]:
@@ -953,6 +960,7 @@ def _rebuilt_with_self_calibration(views: list[InputView], recon_idx: list[int],
         again.refine.selection = report
     again.info["cue_intrinsics"] = cue
     again.info["self_calibration"] = check.to_json(names)
+    again.info["self_calibration_poses"] = _named_poses(views, check)
     again.timings = {**{f"first_pass_{k}": v for k, v in timings.items()}, **again.timings}
     return again
 

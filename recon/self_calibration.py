@@ -84,6 +84,9 @@ class SelfCalibrationCheck:
     focal_ratio: dict[int, float] = field(default_factory=dict)  # alternative / cue
     peer_seconds: float = float("nan")
     poses: PoseDisagreement | None = None  # the two models' poses compared, when both were adjusted
+    #: the poses behind the decision, per view index (cam-to-world, working frame): "cue" and
+    #: "self-calibrated" as bundle-adjusted on the judged tracks, "peer" the self-calibrating SfM's own
+    compared_poses: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
 
     @property
     def replaced(self) -> bool:
@@ -270,7 +273,10 @@ def compare_with_self_calibration(
          else "the cue explains the tracks as well as the self-calibrated model") + f" ({data}{subset})",
         cost_cue, cost_alt, sigma2, float(statistic), threshold, df, n_obs,
         focal_ratio={v: float(alt_fit[1][v].fx / cue_cams[v].fx) for v in views}, peer_seconds=seconds)
-    check.poses = pose_disagreement({v: cue_fit[0][v] for v in views}, {v: alt_fit[0][v] for v in views})
+    check.compared_poses = {"cue": {v: cue_fit[0][v] for v in views},
+                            "self-calibrated": {v: alt_fit[0][v] for v in views},
+                            "peer": {v: np.asarray(peer_c2w[v]) for v in views}}
+    check.poses = pose_disagreement(check.compared_poses["cue"], check.compared_poses["self-calibrated"])
     check.poses.ambiguous = poses_ambiguous(statistic, threshold, check.poses.max_rel_rot_deg)
     if check.replaced:
         check.intrinsics = {v: alt_fit[1][v] for v in tested}

@@ -190,6 +190,14 @@ def test_quick_suite_runs_end_to_end_and_reports_worst_median_and_the_peer(tmp_p
     assert {row for s, row in runs if s == toy} == {"ours-calib", "ours-gt", "pycolmap"}
     assert runs[(toy, "ours-gt")]["registered"] == 3 and runs[(toy, "ours-gt")]["max_rel_rot_deg"] < 0.5
     assert runs[(toy, "ours-calib")]["registered"] == 3
+    # the self-calibrated comparison's three pose sets are scored beside the final poses; its peer is
+    # the benchmark's pycolmap row run on the same pixels (toy_room needs no resize), so the same error
+    calib, peer = runs[(toy, "ours-calib")], runs[(toy, "pycolmap")]
+    assert calib["self_calibration"]["decision"] in ("kept", "replaced")
+    compared = calib["self_calibration_pose_errors"]
+    assert set(compared) == {"cue", "self-calibrated", "peer"}
+    assert all(0.0 <= e["max_rel_rot_deg"] < 180.0 for e in compared.values())
+    assert compared["peer"]["max_rel_rot_deg"] == pytest.approx(peer["max_rel_rot_deg"], abs=1e-6)
     summary = {(s["dataset"], s["row"]): s for s in data["summary"]}
     assert "worse_than_peer" in summary[("toy_room", "ours-calib")]
     md = (tmp_path / "quick.md").read_text()

@@ -106,6 +106,23 @@ def test_a_far_cue_is_replaced_by_the_self_calibrated_model(monkeypatch):
     assert set(doc["pose_disagreement"]["per_view_deg"]) == {"v0", "v1", "v2", "v3"}
 
 
+def test_the_compared_pose_sets_are_the_ones_behind_the_decision(monkeypatch):
+    """compared_poses: the cue's and the self-calibrated model as adjusted on the judged tracks (the
+    latter is what replaces the cue), and the peer's poses as it returned them."""
+    cams, poses, feats, raw, _ = _scene()
+    cue = list(cams)
+    cue[1] = Intrinsics(cams[1].fx * 0.5, cams[1].fy * 0.5, cams[1].cx, cams[1].cy, 320, 240)
+    check = _compare(cue, cams, poses, feats, raw, monkeypatch)
+    got = check.compared_poses
+    assert set(got) == {"cue", "self-calibrated", "peer"} and all(set(p) == {0, 1, 2, 3} for p in got.values())
+    assert all(np.array_equal(got["self-calibrated"][k], check.cam_to_world[k]) for k in range(4))
+    # the peer's start: the true poses turned by 0.5 deg noise, not adjusted
+    assert 0.05 < pose_error_report([got["peer"][k] for k in range(4)], poses).max_rel_rot_deg < 3.0
+    # the disagreement is between the two adjusted models
+    dis = metrics.pose_disagreement(got["cue"], got["self-calibrated"])
+    assert dis.max_rel_rot_deg == pytest.approx(check.poses.max_rel_rot_deg)
+
+
 def test_pose_disagreement_is_the_worst_relative_rotation_difference():
     from scipy.spatial.transform import Rotation
 
