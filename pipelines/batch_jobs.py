@@ -80,6 +80,7 @@ def scene_summary(report: dict[str, Any]) -> dict[str, Any]:
         "registered": report.get("num_reconstructed", len(images)),
         "intrinsics_sources": dict(Counter(v.get("intrinsics_source", "?") for v in images.values())),
         "skipped": len(report.get("skipped", {})),
+        "poses": (report.get("poses") or {}).get("status"),  # recon.pose_reliability
         "recon_seconds": (report.get("timings") or {}).get("total_s"),
     }
     if poses:
@@ -271,13 +272,14 @@ def batch_markdown(doc: dict[str, Any]) -> str:
               f"Ray start-up {_fmt(eng.get('startup_s'), 1)} s, wall {_fmt(doc.get('wall_s'), 1)} s.")
     lines = [f"# Batch `{doc['job']}`: {doc['root']}", "", status, ""]
     if doc["job"] == "recon":
-        lines += [("| scene | status | registered | intrinsics sources | max rel-rot (deg) | max centre err (%) "
-                   "| median rel. dist. err | time (s) | error |"), "|---|---|---|---|---|---|---|---|---|"]
+        lines += [("| scene | status | registered | poses | intrinsics sources | max rel-rot (deg) | max centre err (%) "
+                   "| median rel. dist. err | time (s) | error |"), "|---|---|---|---|---|---|---|---|---|---|"]
         for r in doc["tasks"]:
             gt = r.get("gt") or {}
             src = ", ".join(f"{k} x{v}" for k, v in (r.get("intrinsics_sources") or {}).items()) or "-"
             reg = f"{r['registered']}/{r['num_images']}" if r.get("registered") is not None else "-"
-            lines.append(f"| {r['name']} | {r['status']} | {reg} | {src} | {_fmt(gt.get('max_rel_rot_deg'))} | "
+            lines.append(f"| {r['name']} | {r['status']} | {reg} | {r.get('poses') or '-'} | {src} | "
+                         f"{_fmt(gt.get('max_rel_rot_deg'))} | "
                          f"{_fmt(gt.get('max_centre_err_pct'), 2)} | {_fmt(gt.get('median_rel_dist_err'), 4)} | "
                          f"{_fmt(r.get('seconds'), 1)} | {r.get('error') or ''} |")
     else:

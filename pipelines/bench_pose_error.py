@@ -92,6 +92,7 @@ def run_ours(scene_dir: Path, work: Path, row: str, max_side: int, quiet: bool, 
                                                         "accepted")} for t in sel.get("tests", [])],
                  "selection_pose_disagreement": sel.get("pose_disagreement"),
                  "self_calibration_poses": result.info.get("self_calibration_poses") or {},
+                 "pose_reliability": result.pose_reliability.to_json() if result.pose_reliability is not None else None,
                  "before_refinement": dict(zip(result.names, result.info.get("aligned_cam_to_world", [])))}
 
 

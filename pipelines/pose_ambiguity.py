@@ -11,7 +11,8 @@ uncertainty the data leave in the poses, and the pipeline warns above `AMBIGUOUS
 ("poses uncertain"). This script reads the ours-calib rows of `bench_pose_error --json` files (any
 suite) and sets each run's disagreement against its actual max relative-rotation error, per stage
 and outcome of the test: a table by disagreement band, a scatter plot per stage (PNG) and the
-samples (JSON).
+samples (JSON). It also tables the error by the run's pose status (`recon.pose_reliability`:
+checked / unchecked / uncertain), per zoom protocol.
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from calib.camera import Intrinsics
 from recon.metrics import AMBIGUOUS_POSES_DEG
+from recon.pose_reliability import STATUSES, assess_pose_reliability
 
 #: what each stage compares the cue's model with (the markdown's headings and the plots' titles)
 STAGE_TITLES = {"comparison": "against pycolmap's self-calibrating SfM (recon.self_calibration)",
@@ -122,6 +125,48 @@ def markdown(samples: Sequence[DisagreementSample]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run_status(r: dict[str, Any]) -> str:
+    """A run's pose status: as recorded, else assessed from the fields the record keeps (the same
+    inputs `recon.pipeline.reconstruct` gives `assess_pose_reliability`)."""
+    rel = r.get("pose_reliability")
+    if rel:
+        return rel["status"]
+    return assess_pose_reliability(r.get("sources") or {}, {"pose_disagreement": r.get("selection_pose_disagreement")},
+                                   r.get("self_calibration"), True,
+                                   {n: Intrinsics.from_dict(k) for n, k in (r.get("intrinsics") or {}).items()}).status
+
+
+def status_table(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per pose status and zoom protocol (and all protocols): runs, median / 90th-percentile / worst
+    max relative-rotation error, share above WRONG_DEG and above 2 x WRONG_DEG (ours-calib rows
+    with a model)."""
+    rows = []
+    done = [r for r in runs if r.get("row") == "ours-calib" and r.get("max_rel_rot_deg") is not None]
+    zooms = sorted({str(r.get("zoom")) for r in done})
+    for status in STATUSES:
+        for zoom in [*zooms, "all"]:
+            e = np.array([r["max_rel_rot_deg"] for r in done
+                          if run_status(r) == status and zoom in ("all", str(r.get("zoom")))])
+            rows.append({"status": status, "zoom": zoom, "runs": int(len(e)),
+                         "median_error_deg": float(np.median(e)) if len(e) else None,
+                         "p90_error_deg": float(np.percentile(e, 90)) if len(e) else None,
+                         "worst_error_deg": float(e.max()) if len(e) else None,
+                         "share_above_1": float(np.mean(e > WRONG_DEG)) if len(e) else None,
+                         "share_above_2": float(np.mean(e > 2 * WRONG_DEG)) if len(e) else None})
+    return rows
+
+
+def status_markdown(runs: Sequence[dict[str, Any]]) -> str:
+    lines = ["| pose status | zoom | runs | median error (deg) | 90th pct (deg) | worst (deg) | > 1 deg | > 2 deg |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in status_table(runs):
+        if r["runs"]:
+            lines.append(f"| {r['status']} | {r['zoom']} | {r['runs']} | {r['median_error_deg']:.2f} | "
+                         f"{r['p90_error_deg']:.2f} | {r['worst_error_deg']:.2f} | {100 * r['share_above_1']:.0f} % | "
+                         f"{100 * r['share_above_2']:.0f} % |")
+    return "\n".join(lines) + "\n"
+
+
 def plot(samples: Sequence[DisagreementSample], path: Path, stage: str = "comparison") -> Path:
     import matplotlib
 
@@ -160,13 +205,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     runs = [r for p in args.json for r in json.loads(p.read_text()).get("runs", [])]
     stages = {stage: samples_from_runs(runs, stage) for stage in STAGE_TITLES}
     text = "".join(f"#### {STAGE_TITLES[st]}\n\n{markdown(s)}\n" for st, s in stages.items() if s)
+    text += f"#### Error by pose status (recon.pose_reliability)\n\n{status_markdown(runs)}\n"
     print(text)
     if args.out is not None:
         out = args.out
         out.with_suffix(".md").write_text("### Pose disagreement against the pose error\n\n" + text)
         out.with_suffix(".json").write_text(json.dumps(
-            {st: {"summary": flag_summary(s), "bands": band_table(s),
-                  "samples": [asdict(x) | {"group": x.group} for x in s]} for st, s in stages.items()}, indent=1))
+            {**{st: {"summary": flag_summary(s), "bands": band_table(s),
+                     "samples": [asdict(x) | {"group": x.group} for x in s]} for st, s in stages.items()},
+             "status": status_table(runs)}, indent=1))
         plot(stages["comparison"], out.with_suffix(".png"), "comparison")
         plot(stages["selection"], out.with_name(out.name + "_selection.png"), "selection")
     return 0

@@ -142,6 +142,7 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
         },
         "refinement": result.refine.to_json() if result.refine is not None else {"ok": False, "message": "not run"},
         "self_calibration": result.info.get("self_calibration"),
+        "poses": result.pose_reliability.to_json() if result.pose_reliability is not None else None,
         "num_points": int(num_points),
         "mesh": mesh or {},
         "timings": {**result.timings, **(extra_timings or {})},
@@ -191,6 +192,10 @@ def report_markdown(rep: dict[str, Any]) -> str:
     lines.append(f"Scene: `{rep.get('scene_dir')}` - {rep['num_reconstructed']} of {rep['num_images']} images "
                  f"reconstructed; units: {rep['units']}; poses {rep['pose_convention']}.")
     lines.append("")
+    poses = rep.get("poses")
+    if poses:  # recon.pose_reliability: what the pipeline's own checks say of the poses
+        lines += [f"Poses **{poses['status']}**" + (f": {'; '.join(poses['reasons'])}." if poses["reasons"] else "."),
+                  ""]
     gt = rep.get("ground_truth", {})
     if gt.get("poses"):
         pe = gt["poses"]

@@ -170,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
             pe = gt["poses"]
             line += (f"; vs gt: max rel. rotation {pe['max_rel_rot_deg']:.3f} deg, "
                      f"max centre error {pe['max_centre_err_pct']:.2f} % of extent")
+        if rep.get("poses"):
+            line += f"; poses {rep['poses']['status']}"
         print(line)
     return 0
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from calib.camera import Intrinsics
 from calib.registry import base_source
+from recon.pose_reliability import PoseReliability, assess_pose_reliability
 
 logger = logging.getLogger(__name__)
 
@@ -127,6 +128,8 @@ class Reconstruction:
     timings: dict[str, float] = field(default_factory=dict)
     align_images: list[np.ndarray] = field(default_factory=list)  # per reconstructed view
     info: dict[str, Any] = field(default_factory=dict)
+    # how far the poses can be trusted, from the pipeline's own checks (recon.pose_reliability)
+    pose_reliability: PoseReliability | None = None
 
     @property
     def names(self) -> list[str]:
@@ -176,6 +179,7 @@ class Reconstruction:
             "skipped": dict(self.skipped),
             "pairs": self.pair_status(),
             "refinement": self.refine.to_json() if self.refine is not None else None,
+            "poses": self.pose_reliability.to_json() if self.pose_reliability is not None else None,
             "timings": dict(self.timings),
         }
 
@@ -702,9 +706,12 @@ def _is_given(view: InputView) -> bool:
     return base_source(view.source).startswith(("given", "file"))
 
 
+def _self_calibration_enabled(opts: ReconOptions) -> bool:
+    return opts.self_calibration and opts.select_intrinsics and opts.refine and not opts.optimize_focal
+
+
 def _wants_self_calibration(views: list[InputView], opts: ReconOptions) -> bool:
-    return (opts.self_calibration and opts.select_intrinsics and opts.refine and not opts.optimize_focal
-            and not all(_is_given(v) for v in views))
+    return _self_calibration_enabled(opts) and not all(_is_given(v) for v in views)
 
 
 def _start_self_calibrated_peer(views: list[InputView], work, opts: ReconOptions):
@@ -1010,6 +1017,11 @@ def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,
         t_read += time.perf_counter() - t0
     result = reconstruct_views(views, opts, skipped)
     result.timings = {"read_s": t_read, "calibrate_s": t_calib, **result.timings}
+    result.pose_reliability = assess_pose_reliability(
+        result.sources, (result.refine.selection if result.refine is not None else None),
+        result.info.get("self_calibration"), _self_calibration_enabled(opts), result.intrinsics)
+    log = logger.warning if result.pose_reliability.status == "uncertain" else logger.info
+    log("%s", result.pose_reliability.summary())
     result.info["num_input_images"] = len(views) + len([n for n in skipped if n not in {v.name for v in views}])
     return result
 

@@ -58,3 +58,27 @@ def test_the_model_selection_stage_groups_by_its_joint_test():
     s = pa.samples_from_runs(runs, "selection")
     assert [x.group for x in s] == ["tie", "tie", "cue rejected"] and [x.ambiguous for x in s] == [True, False, False]
     assert pa.samples_from_runs(runs, "comparison") == []
+
+
+def test_error_by_pose_status():
+    """A run's status as recorded, else assessed from its record (sources, the two disagreements,
+    its final intrinsics); the table has each status per zoom protocol and over all."""
+    centred = {"fx": 500.0, "fy": 500.0, "cx": 319.5, "cy": 239.5, "width": 640, "height": 480}
+
+    def run(err, zoom, **fields):
+        return {"row": "ours-calib", "max_rel_rot_deg": err, "zoom": zoom, "sources": {"a": "multiview"},
+                "intrinsics": {"a": centred}, "self_calibration": {"decision": "kept"}, **fields}
+
+    runs = [run(0.4, "centre"), run(0.8, "centre"), run(3.0, "random"),
+            run(9.0, "centre", sources={"a": "prior+refined"}),
+            run(5.0, "random", intrinsics={"a": dict(centred, cx=319.5 + 50.0)}),  # 5.7 deg off the centre
+            run(2.0, "centre", self_calibration={"decision": "not run", "reason": "two views"}),
+            run(7.0, "random", pose_reliability={"status": "uncertain"}),
+            run(1.0, "centre", row="ours-gt")]
+    assert [pa.run_status(r) for r in runs[:7]] == ["checked"] * 3 + ["uncertain"] * 2 + ["unchecked", "uncertain"]
+    rows = {(r["status"], r["zoom"]): r for r in pa.status_table(runs)}
+    assert rows[("checked", "centre")]["runs"] == 2 and rows[("checked", "centre")]["median_error_deg"] == pytest.approx(0.6)
+    assert rows[("checked", "all")]["runs"] == 3 and rows[("checked", "all")]["share_above_1"] == pytest.approx(1 / 3)
+    assert rows[("uncertain", "random")]["runs"] == 2 and rows[("uncertain", "random")]["worst_error_deg"] == 7.0
+    assert rows[("uncertain", "all")]["share_above_2"] == 1.0 and rows[("unchecked", "random")]["runs"] == 0
+    assert "| checked | centre | 2 | 0.60 |" in pa.status_markdown(runs)

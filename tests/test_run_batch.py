@@ -90,10 +90,11 @@ def test_two_reconstructions_and_one_recorded_failure(batch):
         t = tasks[name]
         assert t["status"] == "done" and t["registered"] == 3 and t["num_images"] == 3
         assert t["intrinsics_sources"] == {"given": 3}
+        assert t["poses"] == "unchecked"  # given intrinsics are held, not compared (recon.pose_reliability)
         assert t["gt"]["max_rel_rot_deg"] < 0.5 and t["gt"]["max_centre_err_pct"] < 1.0
         assert output_complete(out / name)
     md = (out / "batch.md").read_text()
-    assert "| room_a | done | 3/3 | given x3 |" in md and "| broken | failed |" in md
+    assert "| room_a | done | 3/3 | unchecked | given x3 |" in md and "| broken | failed |" in md
 
 
 def test_a_worker_killed_mid_scene_is_retried(batch):

@@ -114,6 +114,9 @@ def test_output_files(toy_run):
     assert len(rep["pair_graph"]["pairs"]) == 6
     assert rep["refinement"]["ok"] and rep["refinement"]["intrinsics"].startswith("fixed")
     assert all(v["intrinsics_source"] == "given" for v in rep["images"].values())
+    # given intrinsics are held and not compared: the poses are reported unchecked, and why
+    assert rep["poses"]["status"] == "unchecked" and "given" in rep["poses"]["reasons"][0]
+    assert "Poses **unchecked**" in (out / "report.md").read_text()
     # no temporary folders left beside the output
     assert [p.name for p in out.parent.iterdir() if p.name.startswith(".")] == []
 
@@ -316,6 +319,8 @@ def test_prior_guess_intrinsics_are_refined(tmp_path, monkeypatch):
     rep = json.loads((out / "report.json").read_text())
     assert rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.5
     assert "guessed intrinsics" in rep["refinement"]["intrinsics"]
+    # a guess is never reported as checked, however well it came back
+    assert rep["poses"]["status"] == "uncertain" and rep["poses"]["guessed_views"] == ["view_2.png"]
 
 
 def test_alignment_failure_falls_back_to_incremental_registration(tmp_path, monkeypatch):

@@ -1,0 +1,122 @@
+"""How far a reconstruction's poses can be trusted, from what the pipeline itself checked.
+
+Three statuses, from the checks the refinement ran (nothing here looks at ground truth):
+
+- "uncertain": something the data cannot settle moves the poses. A view's intrinsics are only the
+  field-of-view prior (refined by the tracks alone, which often leave its focal length open); or
+  one of the two comparisons found the tracks fitting two models equally well whose poses differ
+  by more than `AMBIGUOUS_POSES_DEG` (the model selection with focal lengths freed, or the
+  self-calibrated reconstruction) - the largest such disagreement is a lower bound of the error;
+  or an estimated principal point lies so far off the image centre that its viewing direction
+  differs from the centre's by more than `AMBIGUOUS_POSES_DEG` (atan(offset / f)): the rotation
+  of that camera rests on an estimate that few views constrain well, and a wrong one turns the
+  camera by up to that angle (photos straight from a camera have it near the centre).
+- "unchecked": the cue was held, and no independent self-calibrated reconstruction could be built
+  to compare it with (the self-calibrating SfM did not register every view, e.g. two views or wide
+  baselines; the comparison was switched off; or every view's intrinsics were given).
+- "checked": the cue (or the self-calibrated intrinsics that replaced it) was compared with an
+  independent self-calibrated reconstruction on the same tracks, and neither comparison left an
+  ambiguity.
+
+The statuses rank the error, they do not bound it: over the default pose suite (docs/
+pose_benchmark.md) the median max relative-rotation error is about 10 deg for "uncertain", 5 deg
+for "unchecked" and 1 deg for "checked" runs; a principal point that a random-point crop moved and
+the tracks cannot see still goes unnoticed in "checked" ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from calib.camera import Intrinsics
+from calib.registry import base_source
+from recon.metrics import AMBIGUOUS_POSES_DEG
+
+#: the status names, from the most to the least trusted
+STATUSES = ("checked", "unchecked", "uncertain")
+
+
+@dataclass
+class PoseReliability:
+    """status: one of STATUSES; reasons: why (one line each, for the report); guessed_views: views
+    whose intrinsics are the field-of-view prior; disagreement_deg: the largest relative-rotation
+    gap (deg) between two models the tracks fit equally well, a lower bound of the pose error
+    (None when no comparison left an ambiguity)."""
+
+    status: str
+    reasons: list[str] = field(default_factory=list)
+    guessed_views: list[str] = field(default_factory=list)
+    disagreement_deg: float | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"status": self.status, "reasons": list(self.reasons), "guessed_views": list(self.guessed_views),
+                "disagreement_deg": self.disagreement_deg}
+
+    def summary(self) -> str:
+        """One line: the status and its reasons."""
+        return f"poses {self.status}" + (f": {'; '.join(self.reasons)}" if self.reasons else "")
+
+
+def principal_point_angle_deg(cam: Intrinsics) -> float:
+    """Angle (deg) between the viewing directions of the principal point and of the image centre."""
+    offset = float(np.hypot(cam.cx - (cam.width - 1) / 2.0, cam.cy - (cam.height - 1) / 2.0))
+    return float(np.degrees(np.arctan2(offset, 0.5 * (cam.fx + cam.fy))))
+
+
+def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, Any] | None,
+                            self_calibration: Mapping[str, Any] | None, self_calibration_enabled: bool = True,
+                            intrinsics: Mapping[str, Intrinsics] | None = None) -> PoseReliability:
+    """The status of a reconstruction's poses.
+
+    sources: {view name: intrinsics source} of the reconstructed views ("multiview",
+    "prior+refined", "given (ground truth)", ...); selection: the refinement's model-selection
+    record (its "pose_disagreement", as `recon.model_selection` writes it) or None;
+    self_calibration: the self-calibrated comparison's JSON (`SelfCalibrationCheck.to_json`) or
+    None when it did not run; self_calibration_enabled: False when the options switched it off;
+    intrinsics: {view name: the intrinsics the poses were computed with} (their principal points).
+    """
+    reasons: list[str] = []
+    gaps: list[float] = []
+    guessed = [n for n, s in sources.items() if base_source(s) == "prior"]
+    if guessed:
+        reasons.append(f"the intrinsics of {', '.join(guessed)} are the field-of-view prior (a guess the tracks "
+                       "alone refine)")
+    sc = dict(self_calibration or {})
+    decision = sc.get("decision")
+    # the model selection questioned the cue; when the comparison replaced the cue, its poses are gone
+    spd = ((selection or {}).get("pose_disagreement") or {}) if decision != "replaced" else {}
+    if spd.get("ambiguous"):
+        gaps.append(float(spd["max_rel_rot_deg"]))
+        reasons.append(f"the tracks fit the freed focal lengths as well as the cue, with poses up to "
+                       f"{spd['max_rel_rot_deg']:.2f} deg apart")
+    cpd = sc.get("pose_disagreement") or {}
+    if cpd.get("ambiguous"):
+        gaps.append(float(cpd["max_rel_rot_deg"]))
+        reasons.append(f"the tracks fit the self-calibrated reconstruction as well as the cue's, with poses up to "
+                       f"{cpd['max_rel_rot_deg']:.2f} deg apart")
+    off_centre = {n: principal_point_angle_deg(cam) for n, cam in (intrinsics or {}).items()
+                  if not base_source(sources.get(n, "")).startswith(("given", "file"))}
+    off_centre = {n: a for n, a in off_centre.items() if a > AMBIGUOUS_POSES_DEG}
+    if off_centre:
+        reasons.append("the poses rest on principal points estimated off the image centre ("
+                       + ", ".join(f"{n}: {a:.1f} deg" for n, a in off_centre.items())
+                       + " of viewing direction), which turn those cameras by up to that angle if wrong")
+    gap = max(gaps) if gaps else None
+    if reasons:
+        return PoseReliability("uncertain", reasons, guessed, gap)
+    if decision in ("kept", "replaced"):
+        what = "kept" if decision == "kept" else "replaced by the self-calibrated intrinsics"
+        return PoseReliability("checked", [f"the cue was compared with a self-calibrated reconstruction on the same "
+                                           f"tracks and {what}"])
+    if decision is not None:
+        why = sc.get("reason") or "it did not run"
+    elif not self_calibration_enabled:
+        why = "the comparison with a self-calibrated reconstruction is off"
+    elif sources and all(base_source(s).startswith(("given", "file")) for s in sources.values()):
+        why = "every view's intrinsics were given (held, not compared)"
+    else:
+        why = "no self-calibrated reconstruction was compared"
+    return PoseReliability("unchecked", [why])
