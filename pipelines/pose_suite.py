@@ -1,6 +1,8 @@
 """Summaries of a pose-error suite (`bench_pose_error --suite ...`): per scene and row the worst and
 the median run, runs with every view registered, and the runs where ours was worse than the
-self-calibrating peer (pycolmap) by more than PEER_MARGIN_DEG."""
+self-calibrating peer (pycolmap) by more than PEER_MARGIN_DEG; for our cue's row, how many runs
+the pipeline reported checked / unchecked / uncertain (recon.pose_reliability) and the median
+error of the checked ones."""
 
 from __future__ import annotations
 
@@ -9,6 +11,8 @@ from typing import Any
 import numpy as np
 
 from pipelines.bench_common import ROWS, group_runs
+from pipelines.pose_ambiguity import run_status
+from recon.pose_reliability import STATUSES
 
 
 def suite_summary(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -39,6 +43,10 @@ def suite_summary(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
                         PEER_MARGIN_DEG:
                     worse.append(f"{r['setting']} seed {r['seed']}")
             item["worse_than_peer"] = worse
+            status = [(run_status(r), r["max_rel_rot_deg"]) for r in good]
+            item["pose_status"] = {st: sum(1 for s, _ in status if s == st) for st in STATUSES}
+            checked = [e for s, e in status if s == "checked"]
+            item["median_rel_rot_checked_deg"] = float(np.median(checked)) if checked else float("nan")
         out.append(item)
     return out
 
@@ -53,14 +61,18 @@ def suite_markdown(summary: list[dict[str, Any]], records: list[dict[str, Any]],
 
     lines = [f"### {title}", "", "Per scene, over every setting and seed (worst run / median run):", "",
              ("| scene | method | runs | all views registered | max rel-rot worst (deg) | median (deg) "
-              "| max centre worst (%) | median (%) | worst run | runs worse than pycolmap + 0.2 deg |"),
-             "|---|---|---|---|---|---|---|---|---|---|"]
+              "| max centre worst (%) | median (%) | worst run | runs worse than pycolmap + 0.2 deg "
+              "| poses checked / unchecked / uncertain (runs with a model) | median of the checked (deg) |"),
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in summary:
         worse = r.get("worse_than_peer")
+        st = r.get("pose_status")
+        status = " / ".join(str(st[k]) for k in STATUSES) if st else "-"
         lines.append(f"| {r['dataset']} | {r['method']} | {r['runs']} | {r['all_registered_runs']}/{r['runs']} | "
                      f"{f(r['worst_rel_rot_deg'], 3)} | {f(r['median_rel_rot_deg'], 3)} | {f(r['worst_centre_pct'])} | "
                      f"{f(r['median_centre_pct'])} | {r['worst_setting']} | "
-                     f"{'-' if worse is None else (len(worse) if worse else 0)} |")
+                     f"{'-' if worse is None else (len(worse) if worse else 0)} | {status} | "
+                     f"{f(r.get('median_rel_rot_checked_deg'), 3) if st else '-'} |")
     lines += ["", "Per setting (rows side by side; max rel-rot deg / max centre % / registered, worst seed):", ""]
     rows = list(dict.fromkeys(r["row"] for r in records))
     lines += ["| setting | " + " | ".join(ROWS[r] for r in rows) + " |", "|---|" + "---|" * len(rows)]

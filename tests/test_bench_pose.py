@@ -170,12 +170,17 @@ def test_suite_summary_worst_median_and_peer_check():
 
     recs = [rec("ours-calib", 0, 0.5), rec("ours-calib", 1, 2.0), rec("ours-calib", 2, 0.3),
             rec("pycolmap", 0, 0.2), rec("pycolmap", 1, 1.0), rec("pycolmap", 2, 0.25, reg=2)]
+    for r, status in zip(recs, ("checked", "uncertain", "checked")):
+        r["pose_reliability"] = {"status": status}
     s = {r["row"]: r for r in bpe.suite_summary(recs)}
+    # the pipeline's own pose status per run, and the median error of the runs it called checked
+    assert s["ours-calib"]["pose_status"] == {"checked": 2, "unchecked": 0, "uncertain": 1}
+    assert s["ours-calib"]["median_rel_rot_checked_deg"] == pytest.approx(0.4) and "pose_status" not in s["pycolmap"]
     assert s["ours-calib"]["worst_rel_rot_deg"] == 2.0 and s["ours-calib"]["median_rel_rot_deg"] == 0.5
     # seed 0: 0.5 > 0.2 + 0.2; seed 1: 2.0 > 1.2; seed 2: pycolmap did not register every view
     assert s["ours-calib"]["worse_than_peer"] == ["d 3 views seed 0", "d 3 views seed 1"]
     md = bpe.suite_markdown(list(s.values()), recs, "t")
-    assert "| d | ours (fixed K from calib) | 3 | 3/3 | 2.000 | 0.500 |" in md
+    assert "| d | ours (fixed K from calib) | 3 | 3/3 | 2.000 | 0.500 |" in md and "| 2 | 2 / 0 / 1 | 0.400 |" in md
     assert "| d 3 views | 2.000 / 2.00 / 3/3 | 1.000 / 1.00 / 2/3 |" in md
 
 
@@ -194,6 +199,7 @@ def test_quick_suite_runs_end_to_end_and_reports_worst_median_and_the_peer(tmp_p
     # the benchmark's pycolmap row run on the same pixels (toy_room needs no resize), so the same error
     calib, peer = runs[(toy, "ours-calib")], runs[(toy, "pycolmap")]
     assert calib["self_calibration"]["decision"] in ("kept", "replaced")
+    assert calib["pose_reliability"]["status"] in ("checked", "uncertain")  # compared: never "unchecked"
     compared = calib["self_calibration_pose_errors"]
     assert set(compared) == {"cue", "self-calibrated", "peer"}
     assert all(0.0 <= e["max_rel_rot_deg"] < 180.0 for e in compared.values())
