@@ -30,6 +30,8 @@ def test_readme_python_example_runs_and_is_accurate(tmp_path, monkeypatch, capsy
     rec = scope["rec"]
     assert len(rec.poses) == 4 and "toy_room_mesh.ply" in os.listdir(tmp_path)
     assert out.count("view_") >= 8  # calibration lines and pose lines printed
+    assert rec.pose_reliability.status in ("checked", "unchecked", "uncertain")
+    assert f"poses {rec.pose_reliability.status}" in out
     gt = json.loads((ROOT / "data_samples/toy_room/gt/cameras.json").read_text())["images"]
     est = rec.poses
     pe = pose_error_report(est, {n: np.asarray(gt[n]["cam_to_world"]) for n in est})
