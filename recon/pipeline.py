@@ -115,6 +115,7 @@ class Reconstruction:
     `pointmaps` (features, geometries) and `refine`. recon_idx: positions of the reconstructed
     views, input order; `names`, `cam_to_world` (refined when the refinement ran) and the `scene`
     (alignment resolution) follow that order. skipped: {name: reason} of every input left out.
+    pose_reliability: checked / unchecked / uncertain, with the reasons (recon.pose_reliability).
     """
 
     views: list[InputView]
@@ -982,7 +983,8 @@ def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,
     known (at any resolution of the same aspect; a CalibrationResult keeps its source); the others are calibrated with `calib.calibrate(method=options.calib_method)`,
     anchored by the known ones. options.intrinsics_file adds entries from an intrinsics.json.
     Returns a Reconstruction (poses camera-to-world, OpenCV axes; per-view intrinsics and their
-    source; the pair graph with each pair's status; refinement statistics; timings).
+    source; the pair graph with each pair's status; refinement statistics; how far the poses can
+    be trusted, `pose_reliability`; timings).
     depth_model: a loaded depth model for `options.depth_source` (see `estimate_depths`).
     ReconstructionError when fewer than two usable, related views remain.
     """
