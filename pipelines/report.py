@@ -143,6 +143,7 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
         "refinement": result.refine.to_json() if result.refine is not None else {"ok": False, "message": "not run"},
         "self_calibration": result.info.get("self_calibration"),
         "poses": result.pose_reliability.to_json() if result.pose_reliability is not None else None,
+        "alternative_cameras": "alternative_cameras.json" if result.info.get("alternative_cameras") else None,
         "num_points": int(num_points),
         "mesh": mesh or {},
         "timings": {**result.timings, **(extra_timings or {})},
@@ -196,6 +197,8 @@ def report_markdown(rep: dict[str, Any]) -> str:
     if poses:  # recon.pose_reliability: what the pipeline's own checks say of the poses
         lines += [f"Poses **{poses['status']}**" + (f": {'; '.join(poses['reasons'])}." if poses["reasons"] else "."),
                   ""]
+        if rep.get("alternative_cameras"):
+            lines += [f"The other model is in `{rep['alternative_cameras']}` (same format as cameras.json).", ""]
     gt = rep.get("ground_truth", {})
     if gt.get("poses"):
         pe = gt["poses"]

@@ -1,5 +1,7 @@
 """Files of a reconstruction: cameras.json, a COLMAP model, the coloured point cloud, per-view
-depth maps, scene.glb (points + camera frusta) and the fused mesh.
+depth maps, scene.glb (points + camera frusta) and the fused mesh; alternative_cameras.json (the
+cameras.json format) where the tracks fit a self-calibrated model as well, with poses more than
+1 deg apart.
 
 Poses are camera-to-world 4x4 (OpenCV camera axes) in every file written here, except COLMAP's
 own files (world-to-camera, as COLMAP defines). Intrinsics in cameras.json and the COLMAP model
@@ -116,6 +118,15 @@ def write_reconstruction(out: str | Path, result, mesh: str = "bini", seed: int 
     write_json(out / "cameras.json", cameras_json(
         names, full_cams, result.cam_to_world, sources, scene.metric, result.skipped,
         extra={"intrinsics_resolution": "each image's own (full) resolution, OpenCV pixels"}))
+    alternative = result.info.get("alternative_cameras")
+    if alternative:  # the other model the tracks fit as well (recon.pipeline.alternative_cameras)
+        n_alt = len(alternative["names"])
+        write_json(out / "alternative_cameras.json", cameras_json(
+            alternative["names"], alternative["intrinsics"], alternative["cam_to_world"],
+            ["self-calibration (alternative)"] * n_alt, scene.metric,
+            extra={"intrinsics_resolution": "each image's own (full) resolution, OpenCV pixels",
+                   "frame": "the output's (cameras.json), by a similarity fitted on the camera centres and axes",
+                   "disagreement_deg": alternative["disagreement_deg"], "why": alternative["why"]}))
     pts, cols, src = fused_point_cloud(scene, result.align_images)
     write_ply(out / "points.ply", pts, cols)
     # COLMAP model: refined sparse tracks (full observations) + a subsample of the dense cloud

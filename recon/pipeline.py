@@ -893,8 +893,43 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     if ref.self_calibration is not None:
         info["self_calibration"] = ref.self_calibration.to_json({k: views[k].name for k in recon_idx})
         info["self_calibration_poses"] = _named_poses(views, ref.self_calibration)
+        alternative = alternative_cameras(views, recon_idx, list(scene_out.cam_to_world), ref.self_calibration)
+        if alternative is not None:
+            info["alternative_cameras"] = alternative
     return Reconstruction(views, recon_idx, list(scene_out.cam_to_world), scene_out, pm, ref.result, skipped,
                           list(pairs), timings, align_images, info=info)
+
+
+def alternative_cameras(views: list[InputView], recon_idx: list[int], cam_to_world: list[np.ndarray], check
+                        ) -> dict[str, Any] | None:
+    """The self-calibrated model the tracks fit as well as the output's when their poses differ by
+    more than AMBIGUOUS_POSES_DEG (an ambiguous comparison, `check.poses.ambiguous`), else None: per
+    view both models hold, its intrinsics at the image's own resolution and its poses moved onto the
+    output's frame by the similarity that maps its camera centres (and axes) best onto the output's
+    (`recon.metrics.align_cameras_sim3`). {"names", "intrinsics", "cam_to_world",
+    "disagreement_deg", "why"}; `recon.export` writes it as alternative_cameras.json."""
+    from recon.metrics import align_cameras_sim3
+
+    if check is None or check.replaced or check.poses is None or not check.poses.ambiguous:
+        return None
+    alt = check.compared_poses.get("self-calibrated") or {}
+    idx = [k for k in recon_idx if k in alt and k in check.alternative_intrinsics]
+    if len(idx) < 2:
+        return None
+    final = dict(zip(recon_idx, cam_to_world))
+    s, R, t = align_cameras_sim3([alt[k] for k in idx], [final[k] for k in idx])
+    poses = []
+    for k in idx:
+        T = np.eye(4)
+        T[:3, :3] = R @ np.asarray(alt[k])[:3, :3]
+        T[:3, 3] = s * R @ np.asarray(alt[k])[:3, 3] + t
+        poses.append(T)
+    intr = [check.alternative_intrinsics[k].resized_to(views[k].rgb.shape[1], views[k].rgb.shape[0]) for k in idx]
+    gap = float(check.poses.max_rel_rot_deg)
+    return {"names": [views[k].name for k in idx], "intrinsics": intr, "cam_to_world": poses, "disagreement_deg": gap,
+            "why": (f"the tracks fit this self-calibrated model as well as the output (statistic "
+                    f"{check.statistic:.1f}, chi2 threshold {check.threshold:.1f}), and their relative rotations "
+                    f"differ by up to {gap:.2f} deg: either may be right")}
 
 
 def _named_poses(views: list[InputView], check) -> dict[str, dict[str, np.ndarray]]:

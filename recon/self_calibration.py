@@ -87,6 +87,9 @@ class SelfCalibrationCheck:
     #: the poses behind the decision, per view index (cam-to-world, working frame): "cue" and
     #: "self-calibrated" as bundle-adjusted on the judged tracks, "peer" the self-calibrating SfM's own
     compared_poses: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
+    #: the self-calibrated model's intrinsics as adjusted on the judged tracks (working resolution;
+    #: the cue's where they were given), beside its poses in `compared_poses`
+    alternative_intrinsics: dict[int, Intrinsics] = field(default_factory=dict)
 
     @property
     def replaced(self) -> bool:
@@ -277,6 +280,7 @@ def compare_with_self_calibration(
                             "self-calibrated": {v: alt_fit[0][v] for v in views},
                             "peer": {v: np.asarray(peer_c2w[v]) for v in views}}
     check.poses = pose_disagreement(check.compared_poses["cue"], check.compared_poses["self-calibrated"])
+    check.alternative_intrinsics = {v: alt_fit[1][v] for v in views}
     check.poses.ambiguous = poses_ambiguous(statistic, threshold, check.poses.max_rel_rot_deg)
     if check.replaced:
         check.intrinsics = {v: alt_fit[1][v] for v in tested}

@@ -117,6 +117,7 @@ def test_output_files(toy_run):
     # given intrinsics are held and not compared: the poses are reported unchecked, and why
     assert rep["poses"]["status"] == "unchecked" and "given" in rep["poses"]["reasons"][0]
     assert "Poses **unchecked**" in (out / "report.md").read_text()
+    assert rep["alternative_cameras"] is None and not (out / "alternative_cameras.json").exists()
     # no temporary folders left beside the output
     assert [p.name for p in out.parent.iterdir() if p.name.startswith(".")] == []
 
@@ -381,3 +382,55 @@ def test_view_components_largest_first():
 
     assert _components(7, [(0, 1), (2, 3), (3, 4), (6, 5)]) == [[2, 3, 4], [0, 1], [5, 6]]
     assert _components(3, []) == [[0], [1], [2]]
+
+
+def test_an_ambiguous_comparison_writes_the_other_model(tmp_path, monkeypatch):
+    """Where the tracks fit the self-calibrated model as well as the cue's and their poses differ,
+    the run is uncertain and alternative_cameras.json holds that model: its intrinsics at the
+    image's resolution and its poses in the output's frame (a similarity: relative rotations kept)."""
+    import calib
+    import recon.self_calibration as sc
+    from calib.camera import Intrinsics
+    from recon.metrics import pose_disagreement
+
+    scene = write_scene(tmp_path / "s", n=4, with_intrinsics=False)
+    gt = json.loads((scene / "gt" / "cameras.json").read_text())["images"]
+
+    class Result:
+        def __init__(self, cam):
+            self.intrinsics, self.source, self.confidence = cam, "multiview", 0.8
+
+    monkeypatch.setattr(calib, "calibrate", lambda images, method="auto", **kw: [
+        Result(Intrinsics.from_dict(gt[Path(p).name]["intrinsics"])) for p in images])
+    seen = {}
+    real = sc.compare_with_self_calibration
+
+    def tie(*args, **kwargs):  # the real comparison, its outcome declared a tie whose poses differ
+        check = real(*args, **kwargs)
+        assert check.decision == "kept" and check.poses is not None
+        check.poses.ambiguous = True
+        seen["check"] = check
+        return check
+
+    monkeypatch.setattr(sc, "compare_with_self_calibration", tie)
+    out = tmp_path / "out"
+    assert main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "160"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["poses"]["status"] == "uncertain" and rep["alternative_cameras"] == "alternative_cameras.json"
+    assert "alternative_cameras.json" in (out / "report.md").read_text()
+    alt = json.loads((out / "alternative_cameras.json").read_text())
+    cams = json.loads((out / "cameras.json").read_text())
+    assert alt["pose_convention"] == cams["pose_convention"] and sorted(alt["images"]) == sorted(cams["images"])
+    check = seen["check"]
+    names = {k: f"view_{k}.png" for k in check.compared_poses["self-calibrated"]}
+    written = {k: np.array(alt["images"][n]["cam_to_world"]) for k, n in names.items()}
+    assert pose_disagreement(written, check.compared_poses["self-calibrated"]).max_rel_rot_deg < 1e-6
+    for k, n in names.items():
+        e = alt["images"][n]
+        assert e["source"] == "self-calibration (alternative)"
+        want = check.alternative_intrinsics[k].resized_to(320, 240)
+        assert Intrinsics.from_dict(e["intrinsics"]) == want
+    # the similarity puts the model where the output is: camera centres within a fraction of the spread
+    C_alt = np.array([written[k][:3, 3] for k in names])
+    C_out = np.array([np.array(cams["images"][n]["cam_to_world"])[:3, 3] for n in names.values()])
+    assert np.abs(C_alt - C_out).max() < 0.1 * np.ptp(C_out, axis=0).max()
