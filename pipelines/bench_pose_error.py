@@ -92,6 +92,7 @@ def run_ours(scene_dir: Path, work: Path, row: str, max_side: int, quiet: bool, 
                                                         "accepted")} for t in sel.get("tests", [])],
                  "selection_pose_disagreement": sel.get("pose_disagreement"),
                  "self_calibration_poses": result.info.get("self_calibration_poses") or {},
+                 "selection_poses": result.info.get("selection_poses") or {},
                  "pose_reliability": result.pose_reliability.to_json() if result.pose_reliability is not None else None,
                  "before_refinement": dict(zip(result.names, result.info.get("aligned_cam_to_world", [])))}
 
@@ -131,6 +132,7 @@ def measure_pose(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
     gt_k = {v.name: v.intrinsics for v in ctx.zds.views}
     before = info.pop("before_refinement", None)
     compared = info.pop("self_calibration_poses", None) or {}
+    joint = info.pop("selection_poses", None) or {}
     rec.update(info)
     if row.startswith("ours"):  # the cue's and the final intrinsics' errors, with the cue's confidence
         cue = info.get("cue", {})
@@ -144,6 +146,8 @@ def measure_pose(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
         rec["before_refinement"] = _errors(before, gt)
     if compared:  # the self-calibrated comparison's models: cue / self-calibrated (adjusted) / peer
         rec["self_calibration_pose_errors"] = {label: _errors(p, gt) for label, p in compared.items()}
+    if joint:  # the model selection's joint test: the cue held and every cue focal freed, same tracks
+        rec["selection_pose_errors"] = {label: _errors(p, gt) for label, p in joint.items()}
     if "max_rel_rot_deg" not in rec:
         return f"no model ({rec.get('message', '')})"
     return f"max rel-rot {rec['max_rel_rot_deg']:.3f} deg, centre {rec['max_centre_err_pct']:.3f} %"

@@ -134,6 +134,9 @@ class IntrinsicsSelection:
     #: the cue's model against every cue focal length freed (the joint test's two fits): where that
     #: test does not reject the cue, the tracks support both, and this is how far their poses differ
     pose_disagreement: PoseDisagreement | None = None
+    #: the two models of the joint test, as fitted on the same tracks: {"cue fixed" | "focal free":
+    #: (intrinsics, cam_to_world)} (features' resolution; absent when the joint fit failed)
+    joint_models: dict[str, tuple[list[Intrinsics], list[np.ndarray]]] = field(default_factory=dict)
 
     @property
     def refined(self) -> list[int]:
@@ -451,8 +454,12 @@ def select_intrinsics(
         logger.info("model selection: %s vs %s on views %s: statistic %.1f vs chi2(%d, %.3f) = %.1f -> %s",
                     t.larger, t.smaller, t.views, t.statistic, t.df, TEST_LEVEL, t.threshold,
                     "free" if t.accepted else "keep")
+    joint_models = {}
+    if cue and m_all is not None:
+        joint_models = {"cue fixed": (list(m0.intrinsics), list(m0.cam_to_world)),
+                        "focal free": (list(m_all.intrinsics), list(m_all.cam_to_world))}
     return IntrinsicsSelection(best.name, best.intrinsics, best.cam_to_world, best.points, tracks, decisions, tests,
-                               per_view, sigma, disagreement)
+                               per_view, sigma, disagreement, joint_models)
 
 
 def cue_suspects(candidates: dict[int, dict[str, dict[str, Any]]], sources: dict[int, str],

@@ -824,6 +824,7 @@ def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[In
             res.cam_to_world = sel.cam_to_world
     report["seconds"] = time.perf_counter() - t0
     res.selection = report
+    res.joint_models = sel.joint_models
     timings["select_intrinsics_s"] = report["seconds"]
     return res, refined
 
@@ -890,6 +891,9 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     align_images = [cv2.resize(views[k].rgb, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
                     for k, cam in zip(recon_idx, scene_out.intrinsics)]
     info = {"aligned_cam_to_world": aligned, "cue_intrinsics": cue}
+    if ref.result is not None and ref.result.joint_models:
+        info["selection_poses"] = {label: {views[k].name: T[k] for k in recon_idx}
+                                   for label, (_, T) in ref.result.joint_models.items()}
     if ref.self_calibration is not None:
         info["self_calibration"] = ref.self_calibration.to_json({k: views[k].name for k in recon_idx})
         info["self_calibration_poses"] = _named_poses(views, ref.self_calibration)

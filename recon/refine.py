@@ -163,6 +163,8 @@ class RefineResult:
     intrinsics: list[Intrinsics] | None = None  # refined intrinsics (when any were freed)
     free_views: list[int] = field(default_factory=list)
     selection: dict[str, Any] | None = None  # recon.model_selection.IntrinsicsSelection.to_json()
+    #: recon.model_selection.IntrinsicsSelection.joint_models (the joint test's two fitted models)
+    joint_models: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         return {

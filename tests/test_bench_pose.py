@@ -200,6 +200,11 @@ def test_quick_suite_runs_end_to_end_and_reports_worst_median_and_the_peer(tmp_p
     calib, peer = runs[(toy, "ours-calib")], runs[(toy, "pycolmap")]
     assert calib["self_calibration"]["decision"] in ("kept", "replaced")
     assert calib["pose_reliability"]["status"] in ("checked", "uncertain")  # compared: never "unchecked"
+    # the model selection's joint test: both of its models scored too (not when the cue was replaced:
+    # the rebuilt reconstruction holds the self-calibrated intrinsics and runs no selection)
+    selected = [r for (s, row), r in runs.items() if row == "ours-calib" and r["self_calibration"]["decision"] != "replaced"]
+    assert selected or "herzjesu" not in {s.split()[0] for s, _ in runs}  # Herz-Jesu 0,3,6 is one (not run)
+    assert all(set(r["selection_pose_errors"]) == {"cue fixed", "focal free"} for r in selected)
     compared = calib["self_calibration_pose_errors"]
     assert set(compared) == {"cue", "self-calibrated", "peer"}
     assert all(0.0 <= e["max_rel_rot_deg"] < 180.0 for e in compared.values())

@@ -7,7 +7,7 @@ import pytest
 
 from calib.camera import Intrinsics
 from recon.features import Features, TwoViewGeometry
-from recon.metrics import pose_error_report
+from recon.metrics import pose_disagreement, pose_error_report
 from recon.model_selection import chi2_threshold, cue_suspects, intrinsics_identifiable, select_intrinsics
 from recon.refine import refine_poses
 from tests.recon_synthetic import look_at
@@ -92,6 +92,13 @@ def test_a_15_percent_wrong_focal_is_detected_and_fixed():
     # the wrong focal bends the cue's poses away from the freed model's, but the joint test rejected
     # the cue: a detected error, not an ambiguity
     assert sel.pose_disagreement.max_rel_rot_deg > 0.2 and not sel.pose_disagreement.ambiguous
+    # the joint test's two models, kept for the benchmarks: the cue held (view 2 at its wrong focal)
+    # and every focal freed (view 2 back near the truth); their poses are the ones compared above
+    held, free = sel.joint_models["cue fixed"], sel.joint_models["focal free"]
+    assert [c.fx for c in held[0]] == [c.fx for c in cue]
+    assert free[0][2].fx == pytest.approx(cams[2].fx, rel=0.03)
+    assert pose_disagreement(dict(enumerate(held[1])), dict(enumerate(free[1]))).max_rel_rot_deg == pytest.approx(
+        sel.pose_disagreement.max_rel_rot_deg, abs=1e-9)
 
 
 def test_suspect_views_are_tested_on_their_own():
