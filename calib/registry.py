@@ -26,6 +26,11 @@ def base_source(source: str) -> str:
     return str(source).split("+")[0]
 
 
+def is_given_source(source: str) -> bool:
+    """Whether a view's intrinsics were given (a file, ground truth) rather than estimated."""
+    return base_source(source).startswith(("given", "file"))
+
+
 class CalibrationError(ValueError):
     """A calibration method cannot run with the given input or options (also `calib.auto.CalibrationError`)."""
 

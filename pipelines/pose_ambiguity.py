@@ -141,12 +141,12 @@ def status_table(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     max relative-rotation error, share above WRONG_DEG and above 2 x WRONG_DEG (ours-calib rows
     with a model)."""
     rows = []
-    done = [r for r in runs if r.get("row") == "ours-calib" and r.get("max_rel_rot_deg") is not None]
-    zooms = sorted({str(r.get("zoom")) for r in done})
+    done = [(run_status(r), str(r.get("zoom")), r["max_rel_rot_deg"]) for r in runs
+            if r.get("row") == "ours-calib" and r.get("max_rel_rot_deg") is not None]
+    zooms = sorted({z for _, z, _ in done})
     for status in STATUSES:
         for zoom in [*zooms, "all"]:
-            e = np.array([r["max_rel_rot_deg"] for r in done
-                          if run_status(r) == status and zoom in ("all", str(r.get("zoom")))])
+            e = np.array([err for st, z, err in done if st == status and zoom in ("all", z)])
             rows.append({"status": status, "zoom": zoom, "runs": int(len(e)),
                          "median_error_deg": float(np.median(e)) if len(e) else None,
                          "p90_error_deg": float(np.percentile(e, 90)) if len(e) else None,

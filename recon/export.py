@@ -23,6 +23,8 @@ logger = logging.getLogger(__name__)
 COLMAP_DENSE_POINTS = 30_000
 #: Points of scene.glb (a preview).
 GLB_MAX_POINTS = 300_000
+#: what cameras.json and alternative_cameras.json say of their intrinsics
+INTRINSICS_RESOLUTION = "each image's own (full) resolution, OpenCV pixels"
 
 
 def pair_table(result) -> list[dict[str, Any]]:
@@ -117,14 +119,14 @@ def write_reconstruction(out: str | Path, result, mesh: str = "bini", seed: int 
     sources = [result.views[k].source for k in result.recon_idx]
     write_json(out / "cameras.json", cameras_json(
         names, full_cams, result.cam_to_world, sources, scene.metric, result.skipped,
-        extra={"intrinsics_resolution": "each image's own (full) resolution, OpenCV pixels"}))
+        extra={"intrinsics_resolution": INTRINSICS_RESOLUTION}))
     alternative = result.info.get("alternative_cameras")
     if alternative:  # the other model the tracks fit as well (recon.pipeline.alternative_cameras)
         n_alt = len(alternative["names"])
         write_json(out / "alternative_cameras.json", cameras_json(
             alternative["names"], alternative["intrinsics"], alternative["cam_to_world"],
             ["self-calibration (alternative)"] * n_alt, scene.metric,
-            extra={"intrinsics_resolution": "each image's own (full) resolution, OpenCV pixels",
+            extra={"intrinsics_resolution": INTRINSICS_RESOLUTION,
                    "frame": "the output's (cameras.json), by a similarity fitted on the camera centres and axes",
                    "disagreement_deg": alternative["disagreement_deg"], "why": alternative["why"]}))
     pts, cols, src = fused_point_cloud(scene, result.align_images)

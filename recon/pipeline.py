@@ -31,7 +31,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from calib.camera import Intrinsics
-from calib.registry import base_source
+from calib.registry import base_source, is_given_source
 from recon.pose_reliability import PoseReliability, assess_pose_reliability
 
 logger = logging.getLogger(__name__)
@@ -704,7 +704,7 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
 
 
 def _is_given(view: InputView) -> bool:
-    return base_source(view.source).startswith(("given", "file"))
+    return is_given_source(view.source)
 
 
 def _self_calibration_enabled(opts: ReconOptions) -> bool:

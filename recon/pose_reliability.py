@@ -19,9 +19,9 @@ Three statuses, from the checks the refinement ran (nothing here looks at ground
   ambiguity.
 
 The statuses rank the error, they do not bound it: over the default pose suite (docs/
-pose_benchmark.md) the median max relative-rotation error is about 10 deg for "uncertain", 5 deg
-for "unchecked" and 1 deg for "checked" runs; a principal point that a random-point crop moved and
-the tracks cannot see still goes unnoticed in "checked" ones.
+pose_benchmark.md, both zoom protocols) the median max relative-rotation error is 7.4 deg for
+"uncertain", 4.8 deg for "unchecked" and 0.8 deg for "checked" runs; a principal point that a
+random-point crop moved and the tracks cannot see still goes unnoticed in "checked" ones.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from calib.camera import Intrinsics
-from calib.registry import base_source
+from calib.registry import base_source, is_given_source
 from recon.metrics import AMBIGUOUS_POSES_DEG
 
 #: the status names, from the most to the least trusted
@@ -98,7 +98,7 @@ def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, 
         reasons.append(f"the tracks fit the self-calibrated reconstruction as well as the cue's, with poses up to "
                        f"{cpd['max_rel_rot_deg']:.2f} deg apart")
     off_centre = {n: principal_point_angle_deg(cam) for n, cam in (intrinsics or {}).items()
-                  if not base_source(sources.get(n, "")).startswith(("given", "file"))}
+                  if not is_given_source(sources.get(n, ""))}
     off_centre = {n: a for n, a in off_centre.items() if a > AMBIGUOUS_POSES_DEG}
     if off_centre:
         reasons.append("the poses rest on principal points estimated off the image centre ("
@@ -115,7 +115,7 @@ def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, 
         why = sc.get("reason") or "it did not run"
     elif not self_calibration_enabled:
         why = "the comparison with a self-calibrated reconstruction is off"
-    elif sources and all(base_source(s).startswith(("given", "file")) for s in sources.values()):
+    elif sources and all(is_given_source(s) for s in sources.values()):
         why = "every view's intrinsics were given (held, not compared)"
     else:
         why = "no self-calibrated reconstruction was compared"
