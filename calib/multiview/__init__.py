@@ -23,6 +23,8 @@ Pipeline (at a working resolution, long side <= `max_side`; results scaled back 
    estimated principal points must then also explain the tracks alone better than the same start
    with every principal point at the centre (a model comparison that catches line terms which
    slide all principal points and focal lengths together); otherwise the centred model is used.
+   That comparison counts the tracks seen in three or more images: a two-view track tests only
+   its pair's epipolar geometry, which false matches on repeated structure also fit.
 5. The hypothesis that explains the data best (truncated reprojection + line error over the same
    tracks and segments) wins.
 

@@ -30,6 +30,8 @@ class MultiViewOptions:
     pp_test_chi2: float = 13.8  # chi-square(2) at 0.999: the centre is rejected above this
     pp_points_check: bool = True  # estimated principal points must also explain the tracks better
     pp_points_chi2_per_image: float = 13.8  # ... by this many sigma^2 per freed image
+    pp_points_min_views: int = 3  # ... on the tracks seen in this many images: a two-view track tests only its
+    # pair's epipolar geometry, which false matches on repeated structure along the epipolar lines also fit
     min_line_segments: int = 20  # per image, for the Manhattan terms
     loose_assign_deg: float = 40.0  # first Manhattan assignment: candidate-to-axis angle
     vp_sigma_rad: float = 0.001  # precision floor of one image's vanishing direction (correlated errors)

@@ -35,17 +35,20 @@ class Hypothesis:
 
 
 def consistency_score(prep: Prepared, rec: Reconstruction, R_M: np.ndarray | None, tau: float = 2.0,
-                      lines: bool = True) -> float:
+                      lines: bool = True, min_views: int = 2) -> float:
     """Truncated squared error (px²) of every track observation and (with `lines`) every line
     segment under a hypothesis' cameras - the same data for every hypothesis, so lower is better.
     Tracks are re-triangulated (DLT) from the hypothesis' registered cameras; what it cannot
-    explain costs tau²."""
+    explain costs tau². `min_views`: only tracks seen in at least that many images count, and a
+    track is explained only where that many of its views are registered."""
     tr = prep.tracks
     total = 0.0
-    sel = rec.registered[tr.obs_img]
+    length = np.bincount(tr.obs_track, minlength=tr.n_tracks)
+    in_data = length[tr.obs_track] >= min_views
+    sel = rec.registered[tr.obs_img] & in_data
     counts = np.bincount(tr.obs_track[sel], minlength=tr.n_tracks)
-    n_obs_all = len(tr.obs_track)
-    ok_track = counts >= 2
+    n_obs_all = int(np.count_nonzero(in_data))
+    ok_track = counts >= max(2, min_views)
     idx = np.flatnonzero(sel & ok_track[tr.obs_track])
     explained = 0
     if len(idx):
@@ -120,10 +123,13 @@ def check_principal_points_by_points(prep: Prepared, best: "Hypothesis", hyps: l
                             replace(opt, estimate_principal_point=False), {})
     if alt is None:
         return best
-    score_est = consistency_score(prep, best.rec, None, lines=False)
-    score_centre = consistency_score(prep, alt.rec, None, lines=False)
+    min_views = opt.pp_points_min_views
+    score_est = consistency_score(prep, best.rec, None, lines=False, min_views=min_views)
+    score_centre = consistency_score(prep, alt.rec, None, lines=False, min_views=min_views)
     n_free = int(np.count_nonzero(best.pp_free))
-    sigma2 = max(score_est / max(1, len(prep.tracks.obs_track)), 1e-4)
+    length = np.bincount(prep.tracks.obs_track, minlength=prep.tracks.n_tracks)
+    n_data = int(np.count_nonzero(length[prep.tracks.obs_track] >= min_views))
+    sigma2 = max(score_est / max(1, n_data), 1e-4)
     margin = opt.pp_points_chi2_per_image * n_free * sigma2
     logger.debug("principal points by the tracks: estimated %.1f px^2, centre %.1f px^2 (margin %.1f)",
                  score_est, score_centre, margin)
