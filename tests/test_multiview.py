@@ -90,6 +90,24 @@ def test_biased_line_terms_do_not_move_centred_principal_points(herzjesu, tmp_pa
     assert check["kept_estimated"] is False and check["tracks_cost_centre_px2"] <= check["tracks_cost_estimated_px2"] + check["margin_px2"]
 
 
+def test_two_view_false_matches_do_not_move_a_principal_point(shared_datasets, tmp_path):
+    """Castle-P19 views 3, 5, 7, 9, 11, centred zoom (seed 3; the pose suite's worst centred castle
+    run before the fix, 11.6 deg): counted over every track, two-view false matches on the repeated
+    windows made a principal point 209 px off centre explain the tracks better than the centre.
+    Judged on the tracks a third image checks, the centre holds, and every focal length with it."""
+    from pipelines.datasets import load_dataset, zoom_dataset
+
+    ds = zoom_dataset(load_dataset("castle"), tmp_path, mode="centre", seed=3, views=[3, 5, 7, 9, 11], max_side=768)
+    res = calibrate_multiview([v.path for v in ds.views])
+    check = res.stats["principal_point_check"]
+    assert check is not None and check["kept_estimated"] is False
+    assert not any(res.principal_point_estimated)
+    registered = [k for k in range(len(ds.views)) if res.intrinsics[k] is not None]
+    assert len(registered) >= 4
+    for k in registered:
+        assert intrinsics_errors(res.intrinsics[k], ds.views[k].intrinsics).e_f <= 0.05
+
+
 # --- the issue's targets (slow) ------------------------------------------------------------------
 def _errors(ds, res):
     out = []
