@@ -100,7 +100,7 @@ def test_two_view_false_matches_do_not_move_a_principal_point(shared_datasets, t
     ds = zoom_dataset(load_dataset("castle"), tmp_path, mode="centre", seed=3, views=[3, 5, 7, 9, 11], max_side=768)
     res = calibrate_multiview([v.path for v in ds.views])
     check = res.stats["principal_point_check"]
-    assert check is not None and check["kept_estimated"] is False
+    assert check is not None and check["kept_estimated"] is False and check["tracks_min_views"] == 3
     assert not any(res.principal_point_estimated)
     registered = [k for k in range(len(ds.views)) if res.intrinsics[k] is not None]
     assert len(registered) >= 4

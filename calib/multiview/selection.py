@@ -115,7 +115,9 @@ def check_principal_points_by_points(prep: Prepared, best: "Hypothesis", hyps: l
     principal points stay only if the tracks are explained clearly better with them than by the
     same start reconstructed with every principal point at the centre: by more than
     `pp_points_chi2_per_image` x sigma^2 per freed image (sigma^2: the mean truncated squared
-    reprojection error of the estimated model)."""
+    reprojection error of the estimated model). Both are judged on the tracks seen in
+    `pp_points_min_views` (3) or more images: a two-view track tests only its pair's epipolar
+    geometry, and false matches on repeated structure along the epipolar lines fit it."""
     from dataclasses import replace
 
     start = next(h for h in hyps if h[0] == best.name)
@@ -138,7 +140,7 @@ def check_principal_points_by_points(prep: Prepared, best: "Hypothesis", hyps: l
     both = kept.rec.registered & other.rec.registered
     ratio = np.where(both, other.rec.f / np.where(both, kept.rec.f, 1.0), np.nan)
     check = {"tracks_cost_estimated_px2": score_est, "tracks_cost_centre_px2": score_centre, "margin_px2": margin,
-             "kept_estimated": kept_estimated,
+             "kept_estimated": kept_estimated, "tracks_min_views": min_views, "observations": n_data,
              # per image: the focal of the model not kept over the kept one's (None: not in both)
              "other_over_kept_focal": [float(r) if np.isfinite(r) else None for r in ratio]}
     if not check["kept_estimated"]:
