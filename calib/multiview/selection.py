@@ -16,6 +16,7 @@ from calib.multiview.options import MultiViewOptions
 from calib.multiview.prepare import Prepared
 from calib.multiview.reconstruction import Reconstruction, reconstruct_incremental
 from calib.multiview.refine import final_bundle_adjustment
+from calib.multiview.tracks import Tracks
 
 logger = logging.getLogger(__name__)
 
@@ -34,6 +35,12 @@ class Hypothesis:
     pp_check: dict[str, Any] | None = None  # the tracks-only model comparison, when it ran
 
 
+def multi_view_observations(tracks: Tracks, min_views: int) -> np.ndarray:
+    """Mask of the track observations whose track is seen in at least `min_views` images."""
+    length = np.bincount(tracks.obs_track, minlength=tracks.n_tracks)
+    return length[tracks.obs_track] >= min_views
+
+
 def consistency_score(prep: Prepared, rec: Reconstruction, R_M: np.ndarray | None, tau: float = 2.0,
                       lines: bool = True, min_views: int = 2) -> float:
     """Truncated squared error (px²) of every track observation and (with `lines`) every line
@@ -43,8 +50,7 @@ def consistency_score(prep: Prepared, rec: Reconstruction, R_M: np.ndarray | Non
     track is explained only where that many of its views are registered."""
     tr = prep.tracks
     total = 0.0
-    length = np.bincount(tr.obs_track, minlength=tr.n_tracks)
-    in_data = length[tr.obs_track] >= min_views
+    in_data = multi_view_observations(tr, min_views)
     sel = rec.registered[tr.obs_img] & in_data
     counts = np.bincount(tr.obs_track[sel], minlength=tr.n_tracks)
     n_obs_all = int(np.count_nonzero(in_data))
@@ -129,8 +135,7 @@ def check_principal_points_by_points(prep: Prepared, best: "Hypothesis", hyps: l
     score_est = consistency_score(prep, best.rec, None, lines=False, min_views=min_views)
     score_centre = consistency_score(prep, alt.rec, None, lines=False, min_views=min_views)
     n_free = int(np.count_nonzero(best.pp_free))
-    length = np.bincount(prep.tracks.obs_track, minlength=prep.tracks.n_tracks)
-    n_data = int(np.count_nonzero(length[prep.tracks.obs_track] >= min_views))
+    n_data = int(np.count_nonzero(multi_view_observations(prep.tracks, min_views)))  # the observations judged
     sigma2 = max(score_est / max(1, n_data), 1e-4)
     margin = opt.pp_points_chi2_per_image * n_free * sigma2
     logger.debug("principal points by the tracks: estimated %.1f px^2, centre %.1f px^2 (margin %.1f)",
