@@ -152,9 +152,12 @@ class IntrinsicsSelection:
 
 
 def chi2_threshold(df: int, level: float = TEST_LEVEL) -> float:
-    from scipy.stats import chi2
+    """The `level` quantile of chi^2 with `df` degrees of freedom: 2 P^-1(df / 2, level), P the
+    regularised lower incomplete gamma function - what scipy.stats.chi2.ppf computes (to the bit),
+    without importing scipy.stats (0.4 s at start-up)."""
+    from scipy.special import gammaincinv
 
-    return float(chi2.ppf(level, max(1, int(df))))
+    return float(2.0 * gammaincinv(0.5 * max(1, int(df)), level))
 
 
 def _robust_cost(errors: Sequence[np.ndarray]) -> tuple[float, np.ndarray, np.ndarray]:

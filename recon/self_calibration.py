@@ -46,7 +46,7 @@ import numpy as np
 from calib.camera import Intrinsics
 from recon.features import Features, TwoViewGeometry
 from recon.metrics import PoseDisagreement, pose_disagreement, poses_ambiguous
-from recon.model_selection import SIGMA_FLOOR_PX, TEST_LEVEL
+from recon.model_selection import SIGMA_FLOOR_PX, TEST_LEVEL, chi2_threshold
 from recon.refine import _reprojection_errors, _run_ba, build_tracks, triangulate_tracks
 
 logger = logging.getLogger(__name__)
@@ -219,8 +219,6 @@ def compare_with_self_calibration(
     peer: the `self_calibrated_peer` result on ALL the images, or a future of it (the pipeline
     starts it in a thread while the pairs and the alignment run); None: computed here on the
     reconstructed views."""
-    from scipy.stats import chi2
-
     views = [int(v) for v in views]
     tested = [int(v) for v in tested if int(v) in views]
     if not tested:
@@ -268,7 +266,7 @@ def compare_with_self_calibration(
     sigma2 = max(float(np.median(e2_alt)) / 1.386 if len(e2_alt) else SIGMA_FLOOR_PX ** 2, SIGMA_FLOOR_PX ** 2)
     df = len(tested)
     statistic = (cost_cue - cost_alt) / sigma2
-    threshold = float(chi2.ppf(TEST_LEVEL, df))
+    threshold = chi2_threshold(df, TEST_LEVEL)
     subset = f"; views {views}, the self-calibrating SfM did not register views {missing}" if missing else ""
     check = SelfCalibrationCheck(
         "replaced" if statistic > threshold else "kept",

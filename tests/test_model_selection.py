@@ -53,6 +53,15 @@ def test_chi2_threshold_matches_tables():
     assert chi2_threshold(5) == pytest.approx(20.515, abs=1e-3)
 
 
+def test_chi2_threshold_is_scipy_stats_quantile_to_the_bit():
+    from scipy.stats import chi2
+
+    for level in (0.95, 0.99, 0.999):
+        for df in range(1, 41):
+            assert chi2_threshold(df, level) == float(chi2.ppf(level, df))
+    assert chi2_threshold(0) == chi2_threshold(1)  # df floored at 1
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_correct_intrinsics_are_kept(seed):
     cams, poses, feats, geos = _scene(seed=seed)
