@@ -23,6 +23,7 @@ from calib.camera import COLMAP_PIXEL_OFFSET, Intrinsics
 from recon.pycolmap_bridge import (
     c2w_from_rigid,
     image_cam_from_world,
+    pycolmap_log_level,
     quiet_pycolmap,
     rigid_from_c2w,
 )
@@ -220,7 +221,8 @@ def run_pycolmap_sfm(
             opts.mapper.abs_pose_refine_extra_params = False
         out_dir = work / "sparse"
         out_dir.mkdir(exist_ok=True)
-        models = pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=opts)
+        with pycolmap_log_level(3):  # "no model" is reported below, not as a glog line on stderr
+            models = pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=opts)
         result = PycolmapResult(names, models=len(models), seconds=time.perf_counter() - t0)
         if not models:
             result.message = "pycolmap found no model"

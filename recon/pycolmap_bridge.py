@@ -6,6 +6,8 @@ pycolmap is imported inside the functions (it is heavy).
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 
 
@@ -42,3 +44,22 @@ def quiet_pycolmap(level: int = 2) -> None:
         pycolmap.logging.minloglevel = int(level)
     except (ImportError, AttributeError):  # pragma: no cover - older pycolmap
         pass
+
+
+@contextlib.contextmanager
+def pycolmap_log_level(level: int):
+    """pycolmap's glog threshold at `level` inside the block (3 = fatal only), restored afterwards:
+    for calls whose failure the caller reports in its own words (incremental mapping that finds no
+    model logs an error line of its own on stderr)."""
+    try:
+        import pycolmap
+
+        before = int(pycolmap.logging.minloglevel)
+    except (ImportError, AttributeError):  # pragma: no cover - older pycolmap
+        yield
+        return
+    pycolmap.logging.minloglevel = int(level)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = before

@@ -140,3 +140,19 @@ def test_pycolmap_sfm_argument_checks(tmp_path):
         run_pycolmap_sfm([tmp_path / "a.png"], camera_mode="weird")
     with pytest.raises(ValueError, match="one entry"):
         run_pycolmap_sfm([tmp_path / "a.png"], known_intrinsics=[None, None])
+
+
+def test_pycolmap_sfm_without_a_model_says_so_without_a_glog_error(tmp_path, capfd):
+    import cv2
+    import pycolmap
+
+    rng = np.random.default_rng(0)
+    paths = []
+    for k in range(3):  # independent noise: no pair can be verified
+        p = tmp_path / f"noise{k}.png"
+        cv2.imwrite(str(p), rng.integers(0, 255, (120, 160, 3), dtype=np.uint8))
+        paths.append(p)
+    res = run_pycolmap_sfm(paths, work_dir=tmp_path / "work")
+    assert res.models == 0 and res.registered == [] and res.message == "pycolmap found no model"
+    assert pycolmap.logging.minloglevel == 2  # errors only again (quiet_pycolmap) after the mapping
+    assert "Failed to create any sparse model" not in capfd.readouterr().err
