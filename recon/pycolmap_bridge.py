@@ -50,7 +50,8 @@ def quiet_pycolmap(level: int = 2) -> None:
 def pycolmap_log_level(level: int):
     """pycolmap's glog threshold at `level` inside the block (3 = fatal only), restored afterwards:
     for calls whose failure the caller reports in its own words (incremental mapping that finds no
-    model logs an error line of its own on stderr)."""
+    model logs an error line of its own on stderr). The threshold is process-wide: pycolmap calls in
+    other threads meanwhile (the pipeline's self-calibrated peer runs in one) log at it too."""
     try:
         import pycolmap
 
