@@ -16,7 +16,8 @@ Three statuses, from the checks the refinement ran (nothing here looks at ground
   baselines; the comparison was switched off; or every view's intrinsics were given).
 - "checked": the cue (or the self-calibrated intrinsics that replaced it) was compared with an
   independent self-calibrated reconstruction on the same tracks, and neither comparison left an
-  ambiguity.
+  ambiguity. Where the poses rest on principal points at the image centre, the reasons say that
+  the comparison does not test them (the self-calibrated model holds them there too).
 
 The statuses rank the error, they do not bound it: over the default pose suite (docs/
 pose_benchmark.md, both zoom protocols) the median max relative-rotation error is 7.4 deg for
@@ -26,6 +27,7 @@ random-point crop moved and the tracks cannot see still goes unnoticed in "check
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -64,6 +66,18 @@ def principal_point_angle_deg(cam: Intrinsics) -> float:
     """Angle (deg) between the viewing directions of the principal point and of the image centre."""
     offset = float(np.hypot(cam.cx - (cam.width - 1) / 2.0, cam.cy - (cam.height - 1) / 2.0))
     return float(np.degrees(np.arctan2(offset, 0.5 * (cam.fx + cam.fy))))
+
+
+#: principal point within this distance (px) of the image centre counts as held at the centre
+CENTRE_TOLERANCE_PX = 0.5
+
+
+def centred_views(sources: Mapping[str, str], intrinsics: Mapping[str, Intrinsics] | None) -> list[str]:
+    """The views whose intrinsics were not given and whose principal point is the image centre
+    (within CENTRE_TOLERANCE_PX): the comparison with the self-calibrated reconstruction, which
+    keeps every principal point at the centre too, cannot test them. Empty without intrinsics."""
+    return [n for n, cam in (intrinsics or {}).items() if not is_given_source(sources.get(n, ""))
+            and math.hypot(cam.cx - (cam.width - 1) / 2.0, cam.cy - (cam.height - 1) / 2.0) <= CENTRE_TOLERANCE_PX]
 
 
 def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, Any] | None,
@@ -109,8 +123,14 @@ def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, 
         return PoseReliability("uncertain", reasons, guessed, gap)
     if decision in ("kept", "replaced"):
         what = "kept" if decision == "kept" else "replaced by the self-calibrated intrinsics"
-        return PoseReliability("checked", [f"the cue was compared with a self-calibrated reconstruction on the same "
-                                           f"tracks and {what}"])
+        reasons = [f"the cue was compared with a self-calibrated reconstruction on the same tracks and {what}"]
+        centred = centred_views(sources, intrinsics)
+        if centred:
+            which = "every view" if len(centred) == len(intrinsics or {}) else ", ".join(centred)
+            reasons.append(f"the poses rest on principal points at the image centre ({which}), which the comparison "
+                           "does not test: the self-calibrated reconstruction holds them there too, so a cropped "
+                           "image's principal point would go unnoticed")
+        return PoseReliability("checked", reasons)
     if decision is not None:
         why = sc.get("reason") or "it did not run"
     elif not self_calibration_enabled:

@@ -79,3 +79,19 @@ def test_a_principal_point_far_off_centre_makes_the_poses_uncertain():
     # a principal point that was given is not questioned
     given = {"a.png": "given", "b.png": "file"}
     assert assess_pose_reliability(given, None, None, intrinsics={"a.png": far, "b.png": far}).status == "unchecked"
+
+
+def test_checked_poses_say_when_they_rest_on_centred_principal_points():
+    f = 800.0
+    centred = Intrinsics.centred(f, 640, 480)
+    off = Intrinsics(fx=f, fy=f, cx=319.5 + 3.0, cy=239.5, width=640, height=480)  # within AMBIGUOUS_POSES_DEG
+    rel = assess_pose_reliability(SOURCES, None, _kept(), intrinsics={"a.png": centred, "b.png": centred})
+    assert rel.status == "checked" and len(rel.reasons) == 2 and "(every view)" in rel.reasons[1]
+    rel = assess_pose_reliability(SOURCES, None, {"decision": "replaced"}, intrinsics={"a.png": centred, "b.png": off})
+    assert rel.status == "checked" and "(a.png)" in rel.reasons[1] and "does not test" in rel.reasons[1]
+    assert len(assess_pose_reliability(SOURCES, None, _kept(), intrinsics={"a.png": off, "b.png": off}).reasons) == 1
+    assert len(assess_pose_reliability(SOURCES, None, _kept()).reasons) == 1  # no intrinsics: nothing to say
+    # a given principal point at the centre is not an assumption of the comparison
+    given = {"a.png": "given", "b.png": "multiview"}
+    rel = assess_pose_reliability(given, None, _kept(), intrinsics={"a.png": centred, "b.png": centred})
+    assert "(b.png)" in rel.reasons[1]
