@@ -27,7 +27,6 @@ random-point crop moved and the tracks cannot see still goes unnoticed in "check
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -62,10 +61,14 @@ class PoseReliability:
         return f"poses {self.status}" + (f": {'; '.join(self.reasons)}" if self.reasons else "")
 
 
+def principal_point_offset_px(cam: Intrinsics) -> float:
+    """Distance (px) of the principal point from the image centre."""
+    return float(np.hypot(cam.cx - (cam.width - 1) / 2.0, cam.cy - (cam.height - 1) / 2.0))
+
+
 def principal_point_angle_deg(cam: Intrinsics) -> float:
     """Angle (deg) between the viewing directions of the principal point and of the image centre."""
-    offset = float(np.hypot(cam.cx - (cam.width - 1) / 2.0, cam.cy - (cam.height - 1) / 2.0))
-    return float(np.degrees(np.arctan2(offset, 0.5 * (cam.fx + cam.fy))))
+    return float(np.degrees(np.arctan2(principal_point_offset_px(cam), 0.5 * (cam.fx + cam.fy))))
 
 
 #: principal point within this distance (px) of the image centre counts as held at the centre
@@ -76,8 +79,13 @@ def centred_views(sources: Mapping[str, str], intrinsics: Mapping[str, Intrinsic
     """The views whose intrinsics were not given and whose principal point is the image centre
     (within CENTRE_TOLERANCE_PX): the comparison with the self-calibrated reconstruction, which
     keeps every principal point at the centre too, cannot test them. Empty without intrinsics."""
-    return [n for n, cam in (intrinsics or {}).items() if not is_given_source(sources.get(n, ""))
-            and math.hypot(cam.cx - (cam.width - 1) / 2.0, cam.cy - (cam.height - 1) / 2.0) <= CENTRE_TOLERANCE_PX]
+    return [n for n, cam in _estimated(sources, intrinsics).items() if principal_point_offset_px(cam) <= CENTRE_TOLERANCE_PX]
+
+
+def _estimated(sources: Mapping[str, str], intrinsics: Mapping[str, Intrinsics] | None) -> dict[str, Intrinsics]:
+    """The intrinsics of the views whose intrinsics were not given (their principal points are the
+    pipeline's, and its checks may question them)."""
+    return {n: cam for n, cam in (intrinsics or {}).items() if not is_given_source(sources.get(n, ""))}
 
 
 def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, Any] | None,
@@ -111,8 +119,7 @@ def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, 
         gaps.append(float(cpd["max_rel_rot_deg"]))
         reasons.append(f"the tracks fit the self-calibrated reconstruction as well as the cue's, with poses up to "
                        f"{cpd['max_rel_rot_deg']:.2f} deg apart")
-    off_centre = {n: principal_point_angle_deg(cam) for n, cam in (intrinsics or {}).items()
-                  if not is_given_source(sources.get(n, ""))}
+    off_centre = {n: principal_point_angle_deg(cam) for n, cam in _estimated(sources, intrinsics).items()}
     off_centre = {n: a for n, a in off_centre.items() if a > AMBIGUOUS_POSES_DEG}
     if off_centre:
         reasons.append("the poses rest on principal points estimated off the image centre ("
