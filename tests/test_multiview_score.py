@@ -6,14 +6,9 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from calib.multiview.selection import consistency_score
-
-
-def _rotation(axis, angle):
-    axis = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
 def _scene(n_true=60, n_false=40, seed=0):
@@ -22,7 +17,7 @@ def _scene(n_true=60, n_false=40, seed=0):
     rng = np.random.default_rng(seed)
     f = np.array([500.0, 550.0, 600.0])
     c = np.array([[320.0, 240.0]] * 3)
-    R = np.stack([_rotation([0, 1, 0], a) for a in (-0.1, 0.0, 0.1)])
+    R = Rotation.from_rotvec([[0.0, a, 0.0] for a in (-0.1, 0.0, 0.1)]).as_matrix()
     centres = np.array([[-1.0, 0, 0], [0, 0, 0], [1.0, 0, 0]])
     t = -np.einsum("kij,kj->ki", R, centres)
     X = np.column_stack([rng.uniform(-2, 2, n_true), rng.uniform(-1.5, 1.5, n_true), rng.uniform(5, 8, n_true)])
