@@ -576,9 +576,13 @@ def guessed_views(views: list[InputView], idx: Sequence[int], opts: ReconOptions
 
 
 def incremental_registration(pm, work, group: list[int], align_cams, skipped: dict[str, str], why: str,
-                             guessed: Sequence[int] = (), refine_focal: bool = False):
+                             guessed: Sequence[int] = (), refine_focal: bool = False
+                             ) -> tuple[Any, dict[int, Intrinsics]]:
     """Fallback stage when the global alignment fails: a Scene from incremental registration +
-    pose-known depth fusion; the bundle adjustment then refines it as usual."""
+    pose-known depth fusion; the bundle adjustment then refines it as usual. Also returns the
+    registered `guessed` views' intrinsics as the registration's local adjustments left them
+    (working resolution): the poses were found with those values, so the final adjustment starts
+    from them, not from the prior."""
     from recon.refine import depth_from_pairs, incremental_init
     from recon.scene import Scene
 
@@ -591,6 +595,7 @@ def incremental_registration(pm, work, group: list[int], align_cams, skipped: di
         if k not in inc.registered:
             skipped.setdefault(work[k].name, f"not registered: {inc.reasons.get(k, 'no usable 2D-3D matches')}")
     reg = inc.registered
+    refined_guesses = {k: inc.intrinsics[k] for k in guessed if k in reg and inc.intrinsics is not None}
     c2w = {k: inc.cam_to_world[k] for k in reg}
     pairs = [p for p in pm.pairs if p.i in c2w and p.j in c2w]
     metric = bool(pairs) and all(p.metric for p in pairs)
@@ -602,12 +607,13 @@ def incremental_registration(pm, work, group: list[int], align_cams, skipped: di
             c2w[k] = c2w[k].copy()
             c2w[k][:3, 3] *= f
     depth, conf, mask = depth_from_pairs(pairs, c2w, {k: align_cams[k] for k in reg})
-    return Scene(view_names=[work[k].name for k in reg], cam_to_world=[c2w[k] for k in reg],
-                 intrinsics=[align_cams[k] for k in reg], depth=[depth[k] for k in reg],
-                 conf=[conf[k] for k in reg], masks=[mask[k] for k in reg], metric=metric,
-                 skipped={work[k].name: skipped[work[k].name] for k in group if k not in c2w},
-                 info={"initialisation": "incremental registration (global alignment failed)",
-                       "alignment_error": why, "incremental": inc.to_json()})
+    scene = Scene(view_names=[work[k].name for k in reg], cam_to_world=[c2w[k] for k in reg],
+                  intrinsics=[align_cams[k] for k in reg], depth=[depth[k] for k in reg],
+                  conf=[conf[k] for k in reg], masks=[mask[k] for k in reg], metric=metric,
+                  skipped={work[k].name: skipped[work[k].name] for k in group if k not in c2w},
+                  info={"initialisation": "incremental registration (global alignment failed)",
+                        "alignment_error": why, "incremental": inc.to_json()})
+    return scene, refined_guesses
 
 
 def _in_view_order(scene, names: Sequence[str]):
@@ -650,14 +656,17 @@ class Refinement:
 
 
 def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], opts: ReconOptions,
-               timings: dict[str, float], peer: Any = None) -> Refinement:
+               timings: dict[str, float], peer: Any = None,
+               start_intrinsics: Mapping[int, Intrinsics] | None = None) -> Refinement:
     """Bundle adjustment over the feature tracks, initialised by the aligned poses; intrinsics
     held fixed except the views whose intrinsics are only a guess (or all focal lengths with
     `optimize_focal`). Then model selection (`opts.select_intrinsics`, recon.model_selection):
     the same adjustment with focal lengths / principal points freed, kept per view only where a
     likelihood-ratio test says the tracks reject the cue; the adjustment is then run again with
     the chosen intrinsics (observations the wrong cue had rejected come back). Rescales each
-    view's depth map (in `scene`, in place) to the refined poses."""
+    view's depth map (in `scene`, in place) to the refined poses. start_intrinsics: {view:
+    working-resolution intrinsics} the adjustment starts from instead of the view's own (the
+    guessed views' values the incremental registration found its poses with)."""
     from recon.refine import depth_scale_corrections, refine_poses
 
     aligned = dict(zip(recon_idx, scene.cam_to_world))
@@ -667,6 +676,8 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
             feat_cams[k] = cam.resized_to(work[k].intrinsics.width, work[k].intrinsics.height)
     final = dict(aligned)
     guessed = guessed_views(views, recon_idx, opts)
+    for k, cam in (start_intrinsics or {}).items():
+        feat_cams[k] = cam
     if guessed:
         logger.info("intrinsics of %s are a prior guess: refined in the bundle adjustment",
                     ", ".join(views[k].name for k in guessed))
@@ -859,6 +870,7 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     align_cams = [align_intrinsics(w.intrinsics, opts.align_side) for w in work]
     align_pairs = _pairs_for_alignment([p for p in pm.pairs if p.i in group and p.j in group], group)
     t0 = time.perf_counter()
+    start_intrinsics: dict[int, Intrinsics] = {}
     try:
         scene = global_alignment(align_pairs, align_cams, [w.name for w in work], opts)
     except ValueError as exc:
@@ -866,8 +878,9 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
             raise ReconstructionError(f"no reconstruction possible: global alignment failed ({exc})") from None
         logger.warning("global alignment failed (%s); initialising the refinement by incremental "
                        "registration instead", exc)
-        scene = incremental_registration(pm, work, sorted(group), align_cams, skipped, str(exc),
-                                         guessed_views(views, sorted(group), opts), opts.optimize_focal)
+        scene, start_intrinsics = incremental_registration(pm, work, sorted(group), align_cams, skipped, str(exc),
+                                                           guessed_views(views, sorted(group), opts),
+                                                           opts.optimize_focal)
     timings["align_s"] = time.perf_counter() - t0
     for name, reason in scene.skipped.items():
         skipped.setdefault(name, reason)
@@ -875,7 +888,7 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     recon_idx = sorted(index_of[n] for n in scene.view_names)
     scene = _in_view_order(scene, [views[k].name for k in recon_idx])
     aligned = list(scene.cam_to_world)
-    ref = refinement(views, work, pm, scene, recon_idx, opts, timings, peer)
+    ref = refinement(views, work, pm, scene, recon_idx, opts, timings, peer, start_intrinsics)
     if ref.self_calibration is not None and ref.self_calibration.replaced:
         return _rebuilt_with_self_calibration(views, recon_idx, ref, opts, skipped, timings)
     scene_out = Scene(view_names=scene.view_names, cam_to_world=[ref.cam_to_world[k] for k in recon_idx],

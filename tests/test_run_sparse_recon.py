@@ -284,13 +284,13 @@ def test_free_focal_alignment_failure_falls_back(tmp_path, monkeypatch):
     assert rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.5
 
 
-def test_prior_guess_intrinsics_are_refined(tmp_path, monkeypatch):
-    """A view whose intrinsics are only the field-of-view prior (a guess) has its focal length
-    (one, square pixels) and principal point refined while the calibrated views stay fixed."""
+def _calibrate_with_one_guess(monkeypatch, scene: Path, guessed: str, focal_factor: float) -> dict:
+    """Replace calib.calibrate by the true intrinsics ("multiview"), except that view `guessed`
+    gets the field-of-view prior's kind of result: a centred camera with the true focal length
+    times `focal_factor`. Returns the true cameras of cameras.json."""
     import calib
     from calib.camera import Intrinsics
 
-    scene = write_scene(tmp_path / "s", n=4, with_intrinsics=False)
     gt = json.loads((scene / "gt" / "cameras.json").read_text())["images"]
 
     class Result:
@@ -301,13 +301,23 @@ def test_prior_guess_intrinsics_are_refined(tmp_path, monkeypatch):
         out = []
         for p in images:
             k = Intrinsics.from_dict(gt[Path(p).name]["intrinsics"])
-            if Path(p).name == "view_2.png":
-                out.append(Result(Intrinsics.centred(k.fx * 1.2, k.width, k.height), "prior"))
+            if Path(p).name == guessed:
+                out.append(Result(Intrinsics.centred(k.fx * focal_factor, k.width, k.height), "prior"))
             else:
                 out.append(Result(k, "multiview"))
         return out
 
     monkeypatch.setattr(calib, "calibrate", fake_calibrate)
+    return gt
+
+
+def test_prior_guess_intrinsics_are_refined(tmp_path, monkeypatch):
+    """A view whose intrinsics are only the field-of-view prior (a guess) has its focal length
+    (one, square pixels) and principal point refined while the calibrated views stay fixed."""
+    from calib.camera import Intrinsics
+
+    scene = write_scene(tmp_path / "s", n=4, with_intrinsics=False)
+    gt = _calibrate_with_one_guess(monkeypatch, scene, "view_2.png", 1.2)
     out = tmp_path / "out"
     assert main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "160"]) == 0
     cams = json.loads((out / "cameras.json").read_text())["images"]
@@ -344,6 +354,32 @@ def test_alignment_failure_falls_back_to_incremental_registration(tmp_path, monk
     assert rep["ground_truth"]["relative_distance"]["median_rel_dist_err"] < 0.03  # fused depth is sane
     # with --no-refine there is no fallback: a clear error
     assert main([str(scene), "-o", str(tmp_path / "o2"), "-q", "--no-refine"]) == 2
+
+
+def test_registration_fallback_hands_its_refined_guess_to_the_final_adjustment(tmp_path, monkeypatch):
+    """When the global alignment fails, the incremental registration places the views and refines
+    a guessed view's intrinsics in its local adjustments. Its poses fit those values, not the prior,
+    so the final adjustment must start from them: its initial reprojection error is then the
+    registration's own, not that of a 40 % wrong focal length."""
+    import recon.pipeline as mod
+    from calib.camera import Intrinsics
+
+    scene = write_scene(tmp_path / "s", n=4, with_intrinsics=False)
+    gt = _calibrate_with_one_guess(monkeypatch, scene, "view_3.png", 1.4)
+
+    def broken(*args, **kwargs):
+        raise ValueError("initialisation failed: cannot place views [1]")
+
+    monkeypatch.setattr(mod, "_align", broken)
+    out = tmp_path / "out"
+    assert main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "160"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["alignment"]["initialisation"].startswith("incremental registration")
+    assert rep["num_reconstructed"] == 4
+    assert rep["refinement"]["initial_mean_reprojection_error_px"] < 1.0
+    got = Intrinsics.from_dict(json.loads((out / "cameras.json").read_text())["images"]["view_3.png"]["intrinsics"])
+    assert abs(got.fx / Intrinsics.from_dict(gt["view_3.png"]["intrinsics"]).fx - 1) < 0.03
+    assert rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.5
 
 
 def test_learned_depth_source_feeds_the_depth_generator(tmp_path, monkeypatch):
