@@ -1071,9 +1071,11 @@ def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,
         t_read += time.perf_counter() - t0
     result = reconstruct_views(views, opts, skipped)
     result.timings = {"read_s": t_read, "calibrate_s": t_calib, **result.timings}
+    failed = result.refine is not None and not result.refine.ok
     result.pose_reliability = assess_pose_reliability(
         result.sources, (result.refine.selection if result.refine is not None else None),
-        result.info.get("self_calibration"), _self_calibration_enabled(opts), result.intrinsics)
+        result.info.get("self_calibration"), _self_calibration_enabled(opts), result.intrinsics,
+        refinement_failure=result.refine.message if failed else None)
     log = logger.warning if result.pose_reliability.status == "uncertain" else logger.info
     log("%s", result.pose_reliability.summary())
     result.info["num_input_images"] = len(views) + len([n for n in skipped if n not in {v.name for v in views}])

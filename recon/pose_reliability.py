@@ -10,7 +10,9 @@ Three statuses, from the checks the refinement ran (nothing here looks at ground
   or an estimated principal point lies so far off the image centre that its viewing direction
   differs from the centre's by more than `AMBIGUOUS_POSES_DEG` (atan(offset / f)): the rotation
   of that camera rests on an estimate that few views constrain well, and a wrong one turns the
-  camera by up to that angle (photos straight from a camera have it near the centre).
+  camera by up to that angle (photos straight from a camera have it near the centre). Or the
+  final bundle adjustment could not run (too few tracks consistent with the initial poses): the
+  poses are the initialisation's, which the tracks did not confirm.
 - "unchecked": the cue was held, and no independent self-calibrated reconstruction could be built
   to compare it with (the self-calibrating SfM did not register every view, e.g. two views or wide
   baselines; the comparison was switched off; or every view's intrinsics were given).
@@ -90,7 +92,8 @@ def _estimated(sources: Mapping[str, str], intrinsics: Mapping[str, Intrinsics] 
 
 def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, Any] | None,
                             self_calibration: Mapping[str, Any] | None, self_calibration_enabled: bool = True,
-                            intrinsics: Mapping[str, Intrinsics] | None = None) -> PoseReliability:
+                            intrinsics: Mapping[str, Intrinsics] | None = None,
+                            refinement_failure: str | None = None) -> PoseReliability:
     """The status of a reconstruction's poses.
 
     sources: {view name: intrinsics source} of the reconstructed views ("multiview",
@@ -98,9 +101,14 @@ def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, 
     record (its "pose_disagreement", as `recon.model_selection` writes it) or None;
     self_calibration: the self-calibrated comparison's JSON (`SelfCalibrationCheck.to_json`) or
     None when it did not run; self_calibration_enabled: False when the options switched it off;
-    intrinsics: {view name: the intrinsics the poses were computed with} (their principal points).
+    intrinsics: {view name: the intrinsics the poses were computed with} (their principal points);
+    refinement_failure: why the final bundle adjustment did not run, when it was asked for and failed
+    (`RefineResult.message`), else None.
     """
     reasons: list[str] = []
+    if refinement_failure:
+        reasons.append(f"the final bundle adjustment did not run ({refinement_failure}): the poses are the "
+                       "initialisation's, not refined on the tracks")
     gaps: list[float] = []
     guessed = [n for n, s in sources.items() if base_source(s) == "prior"]
     if guessed:

@@ -95,3 +95,10 @@ def test_checked_poses_say_when_they_rest_on_centred_principal_points():
     given = {"a.png": "given", "b.png": "multiview"}
     rel = assess_pose_reliability(given, None, _kept(), intrinsics={"a.png": centred, "b.png": centred})
     assert "(b.png)" in rel.reasons[1]
+
+
+def test_a_skipped_bundle_adjustment_makes_the_poses_uncertain():
+    why = "too few consistent tracks to refine (3)"
+    rel = assess_pose_reliability(SOURCES, None, None, refinement_failure=why)
+    assert rel.status == "uncertain" and why in rel.reasons[0] and "not refined" in rel.reasons[0]
+    assert assess_pose_reliability(SOURCES, None, None, refinement_failure=None).status == "unchecked"

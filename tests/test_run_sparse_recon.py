@@ -382,6 +382,26 @@ def test_registration_fallback_hands_its_refined_guess_to_the_final_adjustment(t
     assert rep["ground_truth"]["poses"]["max_rel_rot_deg"] < 0.5
 
 
+def test_a_failed_bundle_adjustment_is_reported_with_the_poses(tmp_path, monkeypatch):
+    """A final bundle adjustment that cannot run leaves the alignment's poses: the report keeps
+    them, says so in the pose status and does not call them checked."""
+    import recon.refine as refine
+
+    scene = write_scene(tmp_path / "s", n=3)
+
+    def failing(cam_to_world, *args, **kwargs):
+        return refine.RefineResult(list(cam_to_world), np.zeros((0, 3)), [], ok=False,
+                                   message="too few consistent tracks to refine (3)")
+
+    monkeypatch.setattr(refine, "refine_poses", failing)
+    out = tmp_path / "out"
+    assert main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "160"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["num_reconstructed"] == 3
+    assert rep["poses"]["status"] == "uncertain"
+    assert "final bundle adjustment did not run (too few consistent tracks" in rep["poses"]["reasons"][0]
+
+
 def test_learned_depth_source_feeds_the_depth_generator(tmp_path, monkeypatch):
     """`--pointmaps depth --depth dmcalib --weights W --base B`: every view's depth comes from
     depth.estimate(source="dmcalib", ...) with the view's resolved intrinsics and the options
