@@ -334,20 +334,25 @@ def test_prior_guess_intrinsics_are_refined(tmp_path, monkeypatch):
     assert rep["poses"]["status"] == "uncertain" and rep["poses"]["guessed_views"] == ["view_2.png"]
 
 
-def test_alignment_failure_falls_back_to_incremental_registration(tmp_path, monkeypatch):
+def _reconstruct_with_a_failing_alignment(monkeypatch, scene: Path, out: Path) -> dict:
+    """run_sparse_recon on `scene` with the global alignment failing (the incremental-registration
+    fallback takes over); returns report.json, after checking that the fallback placed every view."""
     import recon.pipeline as mod
-
-    scene = write_scene(tmp_path / "s", n=4)
 
     def broken(*args, **kwargs):
         raise ValueError("initialisation failed: cannot place views [1]")
 
     monkeypatch.setattr(mod, "_align", broken)
-    out = tmp_path / "out"
     assert main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "160"]) == 0
     rep = json.loads((out / "report.json").read_text())
     assert rep["num_reconstructed"] == 4
     assert rep["alignment"]["initialisation"].startswith("incremental registration")
+    return rep
+
+
+def test_alignment_failure_falls_back_to_incremental_registration(tmp_path, monkeypatch):
+    scene = write_scene(tmp_path / "s", n=4)
+    rep = _reconstruct_with_a_failing_alignment(monkeypatch, scene, tmp_path / "out")
     assert "cannot place views" in rep["alignment"]["note"]
     pe = rep["ground_truth"]["poses"]
     assert pe["max_rel_rot_deg"] < 0.3 and pe["max_centre_err_pct"] < 1.0
@@ -361,21 +366,12 @@ def test_registration_fallback_hands_its_refined_guess_to_the_final_adjustment(t
     a guessed view's intrinsics in its local adjustments. Its poses fit those values, not the prior,
     so the final adjustment must start from them: its initial reprojection error is then the
     registration's own, not that of a 40 % wrong focal length."""
-    import recon.pipeline as mod
     from calib.camera import Intrinsics
 
     scene = write_scene(tmp_path / "s", n=4, with_intrinsics=False)
     gt = _calibrate_with_one_guess(monkeypatch, scene, "view_3.png", 1.4)
-
-    def broken(*args, **kwargs):
-        raise ValueError("initialisation failed: cannot place views [1]")
-
-    monkeypatch.setattr(mod, "_align", broken)
     out = tmp_path / "out"
-    assert main([str(scene), "-o", str(out), "-q", "--mesh", "none", "--align-side", "160"]) == 0
-    rep = json.loads((out / "report.json").read_text())
-    assert rep["alignment"]["initialisation"].startswith("incremental registration")
-    assert rep["num_reconstructed"] == 4
+    rep = _reconstruct_with_a_failing_alignment(monkeypatch, scene, out)
     assert rep["refinement"]["initial_mean_reprojection_error_px"] < 1.0
     got = Intrinsics.from_dict(json.loads((out / "cameras.json").read_text())["images"]["view_3.png"]["intrinsics"])
     assert abs(got.fx / Intrinsics.from_dict(gt["view_3.png"]["intrinsics"]).fx - 1) < 0.03
