@@ -91,8 +91,10 @@ def run_ours(scene_dir: Path, work: Path, row: str, max_side: int, quiet: bool, 
                  "selection_tests": [{k: t[k] for k in ("larger", "views", "df", "statistic", "chi2_threshold",
                                                         "accepted")} for t in sel.get("tests", [])],
                  "selection_pose_disagreement": sel.get("pose_disagreement"),
+                 "principal_point_check": result.info.get("principal_point_check"),
                  "self_calibration_poses": result.info.get("self_calibration_poses") or {},
                  "selection_poses": result.info.get("selection_poses") or {},
+                 "principal_point_poses": result.info.get("principal_point_poses") or {},
                  "pose_reliability": result.pose_reliability.to_json() if result.pose_reliability is not None else None,
                  "before_refinement": dict(zip(result.names, result.info.get("aligned_cam_to_world", [])))}
 
@@ -133,6 +135,7 @@ def measure_pose(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
     before = info.pop("before_refinement", None)
     compared = info.pop("self_calibration_poses", None) or {}
     joint = info.pop("selection_poses", None) or {}
+    pp_freed = info.pop("principal_point_poses", None) or {}
     rec.update(info)
     if row.startswith("ours"):  # the cue's and the final intrinsics' errors, with the cue's confidence
         cue = info.get("cue", {})
@@ -148,6 +151,8 @@ def measure_pose(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
         rec["self_calibration_pose_errors"] = {label: _errors(p, gt) for label, p in compared.items()}
     if joint:  # the model selection's joint test: the cue held and every cue focal freed, same tracks
         rec["selection_pose_errors"] = {label: _errors(p, gt) for label, p in joint.items()}
+    if pp_freed:  # recon.principal_point_check: each tested view's focal and principal point freed
+        rec["principal_point_pose_errors"] = {name: _errors(p, gt) for name, p in pp_freed.items()}
     if "max_rel_rot_deg" not in rec:
         return f"no model ({rec.get('message', '')})"
     return f"max rel-rot {rec['max_rel_rot_deg']:.3f} deg, centre {rec['max_centre_err_pct']:.3f} %"

@@ -133,7 +133,8 @@ def run_status(r: dict[str, Any]) -> str:
         return rel["status"]
     return assess_pose_reliability(r.get("sources") or {}, {"pose_disagreement": r.get("selection_pose_disagreement")},
                                    r.get("self_calibration"), True,
-                                   {n: Intrinsics.from_dict(k) for n, k in (r.get("intrinsics") or {}).items()}).status
+                                   {n: Intrinsics.from_dict(k) for n, k in (r.get("intrinsics") or {}).items()},
+                                   principal_points=r.get("principal_point_check")).status
 
 
 def status_table(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -142,6 +142,7 @@ def build_report(result, opts, scene_dir: Path | None, num_points: int = 0, mesh
         },
         "refinement": result.refine.to_json() if result.refine is not None else {"ok": False, "message": "not run"},
         "self_calibration": result.info.get("self_calibration"),
+        "principal_point_check": result.info.get("principal_point_check"),
         "poses": result.pose_reliability.to_json() if result.pose_reliability is not None else None,
         "alternative_cameras": "alternative_cameras.json" if result.info.get("alternative_cameras") else None,
         "num_points": int(num_points),

@@ -904,6 +904,11 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     align_images = [cv2.resize(views[k].rgb, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
                     for k, cam in zip(recon_idx, scene_out.intrinsics)]
     info = {"aligned_cam_to_world": aligned, "cue_intrinsics": cue}
+    pp_check = _principal_point_stage(views, pm, ref, recon_idx, opts, timings)
+    if pp_check is not None:
+        info["principal_point_check"] = pp_check.to_json({k: views[k].name for k in recon_idx})
+        info["principal_point_poses"] = {views[t.view].name: {views[k].name: T for k, T in t.freed_cam_to_world.items()}
+                                         for t in pp_check.tests}
     if ref.result is not None and ref.result.joint_models:
         info["selection_poses"] = {label: {views[k].name: T[k] for k in recon_idx}
                                    for label, (_, T) in ref.result.joint_models.items()}
@@ -915,6 +920,26 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
             info["alternative_cameras"] = alternative
     return Reconstruction(views, recon_idx, list(scene_out.cam_to_world), scene_out, pm, ref.result, skipped,
                           list(pairs), timings, align_images, info=info)
+
+
+def _principal_point_stage(views: list[InputView], pm, ref: Refinement, recon_idx: list[int], opts: ReconOptions,
+                           timings: dict[str, float]):
+    """recon.principal_point_check on the final adjustment: every held principal point of a view
+    whose intrinsics were estimated (not given, not a guess, not freed by the model selection);
+    None when the refinement did not run."""
+    from recon.principal_point_check import check_held_principal_points
+
+    res = ref.result
+    if res is None or not res.ok or opts.optimize_focal:
+        return None
+    t0 = time.perf_counter()
+    guessed = guessed_views(views, recon_idx, opts)
+    decisions = ((res.selection or {}).get("decisions") or {})
+    candidates = [k for k in recon_idx if k not in guessed and not _is_given(views[k])
+                  and "principal point" not in str(decisions.get(views[k].name, ""))]
+    check = check_held_principal_points(res, ref.feature_intrinsics, pm.features, recon_idx, candidates, guessed)
+    timings["principal_point_check_s"] = time.perf_counter() - t0
+    return check
 
 
 def alternative_cameras(views: list[InputView], recon_idx: list[int], cam_to_world: list[np.ndarray], check
@@ -1075,7 +1100,8 @@ def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,
     result.pose_reliability = assess_pose_reliability(
         result.sources, (result.refine.selection if result.refine is not None else None),
         result.info.get("self_calibration"), _self_calibration_enabled(opts), result.intrinsics,
-        refinement_failure=result.refine.message if failed else None)
+        refinement_failure=result.refine.message if failed else None,
+        principal_points=result.info.get("principal_point_check"))
     log = logger.warning if result.pose_reliability.status == "uncertain" else logger.info
     log("%s", result.pose_reliability.summary())
     result.info["num_input_images"] = len(views) + len([n for n in skipped if n not in {v.name for v in views}])

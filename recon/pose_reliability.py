@@ -11,15 +11,20 @@ Three statuses, from the checks the refinement ran (nothing here looks at ground
   differs from the centre's by more than `AMBIGUOUS_POSES_DEG` (atan(offset / f)): the rotation
   of that camera rests on an estimate that few views constrain well, and a wrong one turns the
   camera by up to that angle (photos straight from a camera have it near the centre). Or the
-  final bundle adjustment could not run (too few tracks consistent with the initial poses): the
+  tracks reject a principal point the poses hold, and freeing it moves the poses by more than
+  `AMBIGUOUS_POSES_DEG` (`recon.principal_point_check`: one view's focal length and principal
+  point freed at a time, a likelihood-ratio test at the model selection's level): a crop the cue
+  did not see. Or the final bundle adjustment could not run (too few tracks consistent with the initial poses): the
   poses are the initialisation's, which the tracks did not confirm.
 - "unchecked": the cue was held, and no independent self-calibrated reconstruction could be built
   to compare it with (the self-calibrating SfM did not register every view, e.g. two views or wide
   baselines; the comparison was switched off; or every view's intrinsics were given).
 - "checked": the cue (or the self-calibrated intrinsics that replaced it) was compared with an
   independent self-calibrated reconstruction on the same tracks, and neither comparison left an
-  ambiguity. Where the poses rest on principal points at the image centre, the reasons say that
-  the comparison does not test them (the self-calibrated model holds them there too).
+  ambiguity, and no held principal point is disputed by the tracks. The reasons name the views
+  whose held principal points were tested on the tracks, and those left untested (two views never
+  determine one), which the comparison does not test either (the self-calibrated model holds them
+  at the centre too).
 
 The statuses rank the error, they do not bound it: over the default pose suite (docs/
 pose_benchmark.md, both zoom protocols) the median max relative-rotation error is 7.4 deg for
@@ -93,7 +98,8 @@ def _estimated(sources: Mapping[str, str], intrinsics: Mapping[str, Intrinsics] 
 def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, Any] | None,
                             self_calibration: Mapping[str, Any] | None, self_calibration_enabled: bool = True,
                             intrinsics: Mapping[str, Intrinsics] | None = None,
-                            refinement_failure: str | None = None) -> PoseReliability:
+                            refinement_failure: str | None = None,
+                            principal_points: Mapping[str, Any] | None = None) -> PoseReliability:
     """The status of a reconstruction's poses.
 
     sources: {view name: intrinsics source} of the reconstructed views ("multiview",
@@ -103,7 +109,8 @@ def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, 
     None when it did not run; self_calibration_enabled: False when the options switched it off;
     intrinsics: {view name: the intrinsics the poses were computed with} (their principal points);
     refinement_failure: why the final bundle adjustment did not run, when it was asked for and failed
-    (`RefineResult.message`), else None.
+    (`RefineResult.message`), else None; principal_points: the held principal points tested on the
+    final model's tracks (`recon.principal_point_check.PrincipalPointCheck.to_json`) or None.
     """
     reasons: list[str] = []
     if refinement_failure:
@@ -133,13 +140,25 @@ def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, 
         reasons.append("the poses rest on principal points estimated off the image centre ("
                        + ", ".join(f"{n}: {a:.1f} deg" for n, a in off_centre.items())
                        + " of viewing direction), which turn those cameras by up to that angle if wrong")
+    disputed = [t for t in (principal_points or {}).get("tests", [])
+                if t.get("rejected") and float(t.get("pose_gap_deg", 0.0)) > AMBIGUOUS_POSES_DEG]
+    if disputed:
+        gaps.extend(float(t["pose_gap_deg"]) for t in disputed)
+        reasons.append("the tracks reject the principal points the poses hold ("
+                       + ", ".join(f"{t['view']}: freed, it moves {t['shift_px']:.0f} px and the poses by "
+                                   f"{t['pose_gap_deg']:.1f} deg" for t in disputed)
+                       + "), as a crop the cue did not see would")
     gap = max(gaps) if gaps else None
     if reasons:
         return PoseReliability("uncertain", reasons, guessed, gap)
     if decision in ("kept", "replaced"):
         what = "kept" if decision == "kept" else "replaced by the self-calibrated intrinsics"
         reasons = [f"the cue was compared with a self-calibrated reconstruction on the same tracks and {what}"]
-        centred = centred_views(sources, intrinsics)
+        tested = {t["view"] for t in (principal_points or {}).get("tests", [])}
+        if tested:
+            reasons.append(f"the held principal points of {', '.join(sorted(tested))} were tested on the tracks: none "
+                           f"is rejected with poses more than {AMBIGUOUS_POSES_DEG:g} deg apart")
+        centred = [n for n in centred_views(sources, intrinsics) if n not in tested]
         if centred:
             which = "every view" if len(centred) == len(intrinsics or {}) else ", ".join(centred)
             reasons.append(f"the poses rest on principal points at the image centre ({which}), which the comparison "

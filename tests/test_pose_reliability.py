@@ -102,3 +102,39 @@ def test_a_skipped_bundle_adjustment_makes_the_poses_uncertain():
     rel = assess_pose_reliability(SOURCES, None, None, refinement_failure=why)
     assert rel.status == "uncertain" and why in rel.reasons[0] and "not refined" in rel.reasons[0]
     assert assess_pose_reliability(SOURCES, None, None, refinement_failure=None).status == "unchecked"
+
+
+def _pp_test(view: str, rejected: bool, gap_deg: float, shift_px: float = 40.0) -> dict:
+    return {"view": view, "statistic": 120.0 if rejected else 3.0, "chi2_threshold": 18.0, "df": 3,
+            "rejected": rejected, "shift_px": shift_px, "focal_change": 0.01, "pose_gap_deg": gap_deg}
+
+
+def test_a_held_principal_point_the_tracks_reject_makes_the_poses_uncertain_where_it_moves_them():
+    centred = Intrinsics.centred(800.0, 640, 480)
+    cams = {"a.png": centred, "b.png": centred}
+    disputed = {"tests": [_pp_test("a.png", True, 3.2), _pp_test("b.png", False, 0.2)]}
+    rel = assess_pose_reliability(SOURCES, None, _kept(), intrinsics=cams, principal_points=disputed)
+    assert rel.status == "uncertain" and rel.disagreement_deg == 3.2
+    assert len(rel.reasons) == 1 and "a.png: freed, it moves 40 px and the poses by 3.2 deg" in rel.reasons[0]
+    # the larger of the gaps is the lower bound, whichever check found it
+    both = assess_pose_reliability(SOURCES, {"pose_disagreement": _pd(2.5, True)}, _kept(), intrinsics=cams,
+                                   principal_points=disputed)
+    assert both.disagreement_deg == 3.2 and len(both.reasons) == 2
+    # rejected but the poses barely move, or free to move but not rejected: nothing the poses rest on
+    for tests in ([_pp_test("a.png", True, 0.6)], [_pp_test("a.png", False, 5.0)]):
+        rel = assess_pose_reliability(SOURCES, None, _kept(), intrinsics=cams, principal_points={"tests": tests})
+        assert rel.status == "checked"
+
+
+def test_checked_poses_name_the_principal_points_tested_and_those_left_untested():
+    centred = Intrinsics.centred(800.0, 640, 480)
+    cams = {"a.png": centred, "b.png": centred}
+    rel = assess_pose_reliability(SOURCES, None, _kept(), intrinsics=cams,
+                                  principal_points={"tests": [_pp_test("a.png", False, 0.3)]})
+    assert rel.status == "checked" and len(rel.reasons) == 3
+    assert "principal points of a.png were tested on the tracks" in rel.reasons[1]
+    assert "(b.png)" in rel.reasons[2] and "does not test" in rel.reasons[2]
+    every = assess_pose_reliability(SOURCES, None, _kept(), intrinsics=cams,
+                                    principal_points={"tests": [_pp_test("a.png", False, 0.3),
+                                                                _pp_test("b.png", True, 0.4)]})
+    assert len(every.reasons) == 2 and "a.png, b.png" in every.reasons[1]
