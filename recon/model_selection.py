@@ -20,7 +20,8 @@ own (M2 against the model chosen so far), and only on views whose focal length w
 freed only where the tracks reject the cue and constrain the principal point beyond what the focal
 length alone explains - and only where the free intrinsics are identifiable at all
 (`intrinsics_identifiable`, the self-calibration count: two views never determine a principal
-point).
+point). The principal points this module leaves held are tested afterwards, one view at a time,
+by `recon.principal_point_check`.
 
 Per view or jointly: first one JOINT test (every cue view's focal length free, df = their number)
 asks whether the tracks reject the cue at all; each view's share of the joint drop (its own

@@ -700,6 +700,11 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
     check = None
     if _wants_self_calibration(views, opts):
         check = _self_calibration_stage(views, work, pm, res, feat_cams, recon_idx, guessed, opts, timings, peer)
+    if opts.select_intrinsics and not opts.optimize_focal and not (check is not None and check.replaced):
+        res, pp_freed = _free_principal_points_stage(views, pm, res, feat_cams, recon_idx, guessed, timings)
+        refined = sorted(set(refined) | set(pp_freed))
+        for k in recon_idx:
+            final[k] = res.cam_to_world[k]
     if res.intrinsics is not None or refined:
         for k in sorted(set(recon_idx if opts.optimize_focal else guessed) | set(refined)):
             if res.intrinsics is not None and k not in refined:
@@ -920,6 +925,51 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
             info["alternative_cameras"] = alternative
     return Reconstruction(views, recon_idx, list(scene_out.cam_to_world), scene_out, pm, ref.result, skipped,
                           list(pairs), timings, align_images, info=info)
+
+
+def _free_principal_points_stage(views: list[InputView], pm, res, feat_cams: list[Intrinsics], recon_idx: list[int],
+                                 guessed: list[int], timings: dict[str, float]):
+    """recon.principal_point_check.free_rejected_principal_points after the model selection: the held
+    principal points the tracks reject are freed one view at a time (the worst first). Updates
+    `feat_cams` in place, re-runs the adjustment with them and returns (result, freed views); the
+    selection report's decisions say which views and why."""
+    from recon.principal_point_check import free_rejected_principal_points
+    from recon.refine import refine_poses
+
+    t0 = time.perf_counter()
+    decisions = dict((res.selection or {}).get("decisions") or {})
+    candidates = [k for k in recon_idx if k not in guessed and not _is_given(views[k])
+                  and "principal point" not in str(decisions.get(views[k].name, ""))]
+    cams = list(feat_cams)
+    if res.intrinsics is not None:
+        for k in guessed:
+            cams[k] = res.intrinsics[k]
+    freed = free_rejected_principal_points(res, cams, pm.features, recon_idx, candidates, guessed)
+    timings["free_principal_points_s"] = time.perf_counter() - t0
+    if not freed.views:
+        return res, []
+    for k in freed.views:
+        feat_cams[k] = freed.intrinsics[k]
+    again = refine_poses(freed.cam_to_world, feat_cams, pm.features, pm.geometries, views=recon_idx,
+                         free_intrinsics_views=guessed)
+    if not again.ok:
+        logger.warning("principal points of %s not freed: the adjustment with them failed (%s)",
+                       ", ".join(views[k].name for k in freed.views), again.message)
+        for k in freed.views:
+            feat_cams[k] = cams[k]
+        return res, []
+    if again.intrinsics is not None:
+        for k in guessed:
+            feat_cams[k] = again.intrinsics[k]
+    steps = [step.to_json({k: views[k].name for k in recon_idx}) for step in freed.steps]
+    for k, step in zip(freed.views, freed.steps):
+        t = next(t for t in step.tests if t.view == k)
+        decisions[views[k].name] = "refined (focal + principal point: the tracks reject the held principal point)"
+        logger.info("%s: the tracks reject its held principal point (statistic %.1f > %.1f); freed, it moved "
+                    "%.1f px", views[k].name, t.test.statistic, t.test.threshold, t.shift_px)
+    again.selection = {**(res.selection or {}), "decisions": decisions, "principal_point_steps": steps}
+    again.joint_models = res.joint_models
+    return again, list(freed.views)
 
 
 def _principal_point_stage(views: list[InputView], pm, ref: Refinement, recon_idx: list[int], opts: ReconOptions,

@@ -1,18 +1,24 @@
-"""Do the final poses rest on principal points the tracks would move?
+"""Held principal points tested on the tracks, freed where the tracks reject them.
 
 The reconstruction holds each view's principal point where the cue put it (the image centre for
-most cues, an estimate for a cropped photo). Neither the model selection nor the self-calibrated
-comparison tests a held principal point: the peer holds it at the centre too. A crop the cue did
-not see (a random-point zoom, a photo cropped off-centre) then turns that camera unnoticed.
+most cues, an estimate for a cropped photo). The model selection tests a principal point only
+where it already freed that view's focal length, and the self-calibrated comparison not at all
+(the peer holds it at the centre too). A crop the cue did not see (a photo cropped off-centre, a
+random-point zoom) would then turn that camera unnoticed.
 
-This check tests each held principal point on the final model's own tracks: the final bundle
+`check_held_principal_points` tests each held principal point on a model's own tracks: the bundle
 adjustment is run again from its solution with one view's focal length and principal point freed
 (df 3; the guessed views, free in every model, stay free), and the drop of the robust cost is a
 likelihood-ratio statistic like the model selection's (`recon.model_selection._test`), at the
 same level, Bonferroni-corrected over the views tested. It reports, per view, the statistic, the
 principal-point shift the tracks ask for and how far the poses move (the relative-rotation gap
-between the two fits). Nothing here changes a pose: the freed model is an alternative the data
-support, and the gap says how much the poses depend on that view's principal point.
+between the two fits).
+
+`free_rejected_principal_points` frees them by forward selection, the worst first, as the model
+selection frees focal lengths; the pipeline (`recon.pipeline.refinement`) runs it after the model
+selection and the self-calibrated comparison, then checks the final model again for the pose
+status (`recon.pose_reliability`: a rejected principal point that moves the poses by more than
+1 deg makes them uncertain).
 
 Only views whose freed intrinsics the tracks can determine are tested
 (`recon.model_selection.intrinsics_identifiable`: two views never determine a principal point).
@@ -48,6 +54,7 @@ class PrincipalPointTest:
     #: the freed fit: the view's intrinsics and every view's pose (cam-to-world), features' resolution
     freed_intrinsics: Intrinsics | None = None
     freed_cam_to_world: dict[int, np.ndarray] = field(default_factory=dict)
+    freed_fit: Any = field(default=None, repr=False)  # recon.model_selection._Fit of the freed model
 
     def to_json(self, name: str) -> dict[str, Any]:
         return {"view": name, "statistic": self.test.statistic, "chi2_threshold": self.test.threshold,
@@ -118,7 +125,53 @@ def check_held_principal_points(refined: Any, intrinsics: Sequence[Intrinsics], 
                                 {k: larger.cam_to_world[k] for k in model_views}).max_rel_rot_deg
         out.tests.append(PrincipalPointTest(v, t, float(np.hypot(b.cx - a.cx, b.cy - a.cy)),
                                             float(b.fx / a.fx - 1.0), float(gap), b,
-                                            {k: larger.cam_to_world[k] for k in model_views}))
+                                            {k: larger.cam_to_world[k] for k in model_views}, larger))
         logger.info("principal point of view %d: statistic %.1f vs %.1f, shift %.1f px, poses %.2f deg apart",
                     v, t.statistic, t.threshold, out.tests[-1].shift_px, gap)
+    return out
+
+
+@dataclass
+class FreedPrincipalPoints:
+    """Forward selection of the held principal points the tracks reject: `views` freed in that
+    order, `intrinsics` / `cam_to_world` the last freed model (every view, features' resolution),
+    `steps` the checks that chose them (the last one found nothing more to free)."""
+
+    views: list[int]
+    intrinsics: list[Intrinsics]
+    cam_to_world: list[np.ndarray]
+    steps: list[PrincipalPointCheck] = field(default_factory=list)
+
+
+def free_rejected_principal_points(refined: Any, intrinsics: Sequence[Intrinsics], features: Sequence[Any],
+                                   views: Sequence[int], candidates: Sequence[int], guessed: Sequence[int] = ()
+                                   ) -> FreedPrincipalPoints:
+    """Free, one view at a time, the held principal points the tracks reject: each step tests the
+    remaining candidates (`check_held_principal_points`, from the model chosen so far) and frees the
+    view whose test passes by the largest margin (its focal length and principal point take the
+    freed fit's values, then held); it stops at the first step that rejects none. As in the model
+    selection's forward selection of focal lengths, freeing the worst view first keeps the others
+    from absorbing its error: a view rejected only through another's wrong principal point is no
+    longer rejected once that one is freed. A view not rejected in a step is not tested again."""
+    from recon.refine import RefineResult
+
+    cams = list(intrinsics)
+    current = RefineResult(list(refined.cam_to_world), refined.points, list(refined.tracks))
+    remaining = [int(v) for v in candidates]
+    out = FreedPrincipalPoints([], cams, list(current.cam_to_world))
+    while remaining:
+        step = check_held_principal_points(current, cams, features, views, remaining, guessed)
+        out.steps.append(step)
+        rejected = step.rejected
+        if not rejected:
+            break
+        best = max(rejected, key=lambda t: t.test.statistic - t.test.threshold)
+        fit = best.freed_fit
+        cams[best.view] = fit.intrinsics[best.view]
+        current = RefineResult(list(fit.cam_to_world), fit.points, list(current.tracks))
+        out.views.append(best.view)
+        remaining = [t.view for t in rejected if t.view != best.view]
+        logger.info("principal point of view %d freed (statistic %.1f vs %.1f): moved %.1f px", best.view,
+                    best.test.statistic, best.test.threshold, best.shift_px)
+    out.intrinsics, out.cam_to_world = cams, list(current.cam_to_world)
     return out

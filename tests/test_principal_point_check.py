@@ -79,14 +79,16 @@ def test_a_bundle_without_tracks_tests_nothing():
     assert not check.tests and check.untested == {0: "too few tracks", 1: "too few tracks", 2: "too few tracks"}
 
 
-def test_the_sample_scene_finds_the_principal_point_its_cue_held_at_the_centre():
+def test_the_sample_scene_frees_the_principal_point_its_cue_held_at_the_centre():
     """End to end on four views of the sample scene, with the true focal lengths as an estimated cue
     whose principal points are all at the centre: view_03's true one is 5.8 px off (164.5, 116.5).
-    The check on the final model asks for it back, and the report carries the test."""
+    The tracks reject the held one, the pipeline frees it to within 2 px of the truth, and the views
+    whose principal point is at the centre keep theirs."""
     import json
     from pathlib import Path
 
     from calib.auto import CalibrationResult
+    from recon.metrics import pose_error_report
     from recon.pipeline import ReconOptions, reconstruct
 
     toy = Path(__file__).resolve().parents[1] / "data_samples" / "toy_room"
@@ -99,13 +101,65 @@ def test_the_sample_scene_finds_the_principal_point_its_cue_held_at_the_centre()
         k = Intrinsics.from_dict(gt[n]["intrinsics"])
         cue[n] = CalibrationResult(n, Intrinsics.centred(k.fx, k.width, k.height), "multiview", 0.9)
     rec = reconstruct([toy / "images" / n for n in names], intrinsics=cue, options=ReconOptions(align_side=160))
-    tests = {t["view"]: t for t in rec.info["principal_point_check"]["tests"]}
-    assert "view_03.png" in tests and "view_05.png" in tests
-    t3 = tests["view_03.png"]
+    decisions = rec.refine.selection["decisions"]
+    assert decisions["view_03.png"] == "refined (focal + principal point: the tracks reject the held principal point)"
+    assert decisions["view_04.png"] == decisions["view_05.png"] == "kept"
     true_pp = np.array([gt["view_03.png"]["intrinsics"]["cx"], gt["view_03.png"]["intrinsics"]["cy"]])
-    freed = np.array([t3["freed_intrinsics"]["cx"], t3["freed_intrinsics"]["cy"]])
-    assert t3["rejected"] and t3["statistic"] > 2 * t3["chi2_threshold"]
-    assert np.linalg.norm(freed - true_pp) < 2.0 < 5.0 < np.linalg.norm(true_pp - [159.5, 119.5])
-    # view_05's principal point is at the centre, as held: not rejected, barely moved
-    assert not tests["view_05.png"]["rejected"] and tests["view_05.png"]["shift_px"] < 2.0
-    assert "principal_point_check_s" in rec.timings
+    got = rec.intrinsics["view_03.png"]
+    assert np.linalg.norm([got.cx - true_pp[0], got.cy - true_pp[1]]) < 2.0 < 5.0 < np.linalg.norm(true_pp - [159.5, 119.5])
+    steps = rec.refine.selection["principal_point_steps"]
+    first = {t["view"]: t for t in steps[0]["tests"]}
+    assert first["view_03.png"]["rejected"] and first["view_03.png"]["statistic"] > 2 * first["view_03.png"]["chi2_threshold"]
+    assert not steps[-1]["tests"] or not any(t["rejected"] for t in steps[-1]["tests"])
+    # the final model's check: the centred views' principal points are not rejected, barely moved
+    final = {t["view"]: t for t in rec.info["principal_point_check"]["tests"]}
+    assert set(final) == {"view_04.png", "view_05.png"}
+    assert not any(t["rejected"] for t in final.values()) and all(t["shift_px"] < 2.0 for t in final.values())
+    pe = pose_error_report(rec.poses, {n: np.asarray(gt[n]["cam_to_world"]) for n in names})
+    assert pe.max_rel_rot_deg < 0.5
+    assert {"principal_point_check_s", "free_principal_points_s"} <= set(rec.timings)
+
+
+def _turned(poses, cams, view, dx, dy):
+    """The poses with `view` turned so that a principal point held (dx, dy) px off its true one fits
+    (a shift d is nearly a rotation by d / f), as the alignment would have placed it."""
+    f = cams[view].fx
+    turn = Rotation.from_rotvec([dy / f, 0, 0]).as_matrix() @ Rotation.from_rotvec([0, -dx / f, 0]).as_matrix()
+    out = [T.copy() for T in poses]
+    out[view][:3, :3] = poses[view][:3, :3] @ turn.T
+    return out
+
+
+def test_forward_selection_frees_the_wrong_principal_points_worst_first_and_no_other():
+    from recon.metrics import pose_error_report
+    from recon.principal_point_check import free_rejected_principal_points
+
+    cams, poses, feats, geos = _scene(seed=2)
+    held = list(cams)
+    held[2] = _shift_pp(cams[2], -32.0, 24.0)  # 40 px off
+    held[4] = _shift_pp(cams[4], 15.0, -12.0)  # 19 px off
+    start = _turned(_turned(poses, cams, 2, -32.0, 24.0), cams, 4, 15.0, -12.0)
+    fixed = refine_poses(start, held, feats, geos)
+    assert fixed.ok and min(fixed.per_view_observations) > 100
+    freed = free_rejected_principal_points(fixed, held, feats, list(range(5)), list(range(5)))
+    assert freed.views == [2, 4]  # the worse one first
+    for v in (2, 4):
+        got, true = freed.intrinsics[v], cams[v]
+        assert np.hypot(got.cx - true.cx, got.cy - true.cy) < 2.0
+        assert got.fx == pytest.approx(true.fx, rel=0.01)
+    for v in (0, 1, 3):
+        assert freed.intrinsics[v] == held[v]
+    assert not freed.steps[-1].rejected  # the last step found nothing more to free
+    before = pose_error_report(fixed.cam_to_world, poses).max_rel_rot_deg
+    after = pose_error_report(freed.cam_to_world, poses).max_rel_rot_deg
+    assert after < 0.3 < 2.0 < before
+
+
+def test_forward_selection_frees_nothing_where_the_held_principal_points_are_right():
+    from recon.principal_point_check import free_rejected_principal_points
+
+    cams, poses, feats, geos = _scene(seed=1)
+    fixed = refine_poses(poses, cams, feats, geos)
+    freed = free_rejected_principal_points(fixed, list(cams), feats, list(range(5)), list(range(5)))
+    assert freed.views == [] and len(freed.steps) == 1
+    assert freed.intrinsics == list(cams)
