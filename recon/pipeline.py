@@ -927,6 +927,14 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
                           list(pairs), timings, align_images, info=info)
 
 
+def _held_principal_points(views: list[InputView], recon_idx: list[int], guessed: list[int],
+                           decisions: Mapping[str, str]) -> list[int]:
+    """The views whose principal point the poses hold at an estimate: not given, not a guess (free
+    anyway), not freed by the model selection (its decision names the principal point)."""
+    return [k for k in recon_idx if k not in guessed and not _is_given(views[k])
+            and "principal point" not in str(decisions.get(views[k].name, ""))]
+
+
 def _free_principal_points_stage(views: list[InputView], pm, res, feat_cams: list[Intrinsics], recon_idx: list[int],
                                  guessed: list[int], timings: dict[str, float]):
     """recon.principal_point_check.free_rejected_principal_points after the model selection: the held
@@ -938,8 +946,7 @@ def _free_principal_points_stage(views: list[InputView], pm, res, feat_cams: lis
 
     t0 = time.perf_counter()
     decisions = dict((res.selection or {}).get("decisions") or {})
-    candidates = [k for k in recon_idx if k not in guessed and not _is_given(views[k])
-                  and "principal point" not in str(decisions.get(views[k].name, ""))]
+    candidates = _held_principal_points(views, recon_idx, guessed, decisions)
     cams = list(feat_cams)
     if res.intrinsics is not None:
         for k in guessed:
@@ -984,9 +991,7 @@ def _principal_point_stage(views: list[InputView], pm, ref: Refinement, recon_id
         return None
     t0 = time.perf_counter()
     guessed = guessed_views(views, recon_idx, opts)
-    decisions = ((res.selection or {}).get("decisions") or {})
-    candidates = [k for k in recon_idx if k not in guessed and not _is_given(views[k])
-                  and "principal point" not in str(decisions.get(views[k].name, ""))]
+    candidates = _held_principal_points(views, recon_idx, guessed, (res.selection or {}).get("decisions") or {})
     check = check_held_principal_points(res, ref.feature_intrinsics, pm.features, recon_idx, candidates, guessed)
     timings["principal_point_check_s"] = time.perf_counter() - t0
     return check

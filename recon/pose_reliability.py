@@ -29,7 +29,7 @@ Three statuses, from the checks the refinement ran (nothing here looks at ground
 The statuses rank the error, they do not bound it: over the default pose suite (docs/
 pose_ambiguity.md, both zoom protocols) the median max relative-rotation error is 7.6 deg for
 "uncertain", 4.6 deg for "unchecked" and 0.5 deg for "checked" runs (centred: 0.46 deg, 17 % of
-them more than 1 deg off). Two of the 38 checked runs are random-point crops (7.8 and 11.4 deg)
+them more than 1 deg off). Two of the 38 checked runs are random-point crops (4.2 and 11.4 deg)
 whose moved principal points the tracks did not reject.
 """
 
