@@ -653,6 +653,8 @@ class Refinement:
     feature_intrinsics: list[Intrinsics]
     changed: set[int]
     self_calibration: Any = None  # recon.self_calibration.SelfCalibrationCheck, when it ran
+    #: the held principal points' tests the forward selection ended with (recon.principal_point_check)
+    principal_points: Any = None
 
 
 def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], opts: ReconOptions,
@@ -700,8 +702,9 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
     check = None
     if _wants_self_calibration(views, opts):
         check = _self_calibration_stage(views, work, pm, res, feat_cams, recon_idx, guessed, opts, timings, peer)
+    pp_tests = None
     if opts.select_intrinsics and not opts.optimize_focal and not (check is not None and check.replaced):
-        res, pp_freed = _free_principal_points_stage(views, pm, res, feat_cams, recon_idx, guessed, timings)
+        res, pp_freed, pp_tests = _free_principal_points_stage(views, pm, res, feat_cams, recon_idx, guessed, timings)
         refined = sorted(set(refined) | set(pp_freed))
         for k in recon_idx:
             final[k] = res.cam_to_world[k]
@@ -716,7 +719,7 @@ def refinement(views: list[InputView], work, pm, scene, recon_idx: list[int], op
                                      [pm.features[k] for k in recon_idx], [feat_cams[k] for k in recon_idx])
     for n, s in enumerate(scales):
         scene.depth[n] = (scene.depth[n] * s).astype(np.float32)
-    return Refinement(res, final, feat_cams, changed, check)
+    return Refinement(res, final, feat_cams, changed, check, pp_tests)
 
 
 def _is_given(view: InputView) -> bool:
@@ -939,8 +942,8 @@ def _free_principal_points_stage(views: list[InputView], pm, res, feat_cams: lis
                                  guessed: list[int], timings: dict[str, float]):
     """recon.principal_point_check.free_rejected_principal_points after the model selection: the held
     principal points the tracks reject are freed one view at a time (the worst first). Updates
-    `feat_cams` in place, re-runs the adjustment with them and returns (result, freed views); the
-    selection report's decisions say which views and why."""
+    `feat_cams` in place, re-runs the adjustment with them and returns (result, freed views, the held
+    principal points' latest tests); the selection report's decisions say which views and why."""
     from recon.principal_point_check import free_rejected_principal_points
     from recon.refine import refine_poses
 
@@ -954,7 +957,7 @@ def _free_principal_points_stage(views: list[InputView], pm, res, feat_cams: lis
     freed = free_rejected_principal_points(res, cams, pm.features, recon_idx, candidates, guessed)
     timings["free_principal_points_s"] = time.perf_counter() - t0
     if not freed.views:
-        return res, []
+        return res, [], freed.last_tests()
     for k in freed.views:
         feat_cams[k] = freed.intrinsics[k]
     again = refine_poses(freed.cam_to_world, feat_cams, pm.features, pm.geometries, views=recon_idx,
@@ -964,7 +967,7 @@ def _free_principal_points_stage(views: list[InputView], pm, res, feat_cams: lis
                        ", ".join(views[k].name for k in freed.views), again.message)
         for k in freed.views:
             feat_cams[k] = cams[k]
-        return res, []
+        return res, [], None
     if again.intrinsics is not None:
         for k in guessed:
             feat_cams[k] = again.intrinsics[k]
@@ -976,19 +979,23 @@ def _free_principal_points_stage(views: list[InputView], pm, res, feat_cams: lis
                     "%.1f px", views[k].name, t.test.statistic, t.test.threshold, t.shift_px)
     again.selection = {**(res.selection or {}), "decisions": decisions, "principal_point_steps": steps}
     again.joint_models = res.joint_models
-    return again, list(freed.views)
+    return again, list(freed.views), freed.last_tests()
 
 
 def _principal_point_stage(views: list[InputView], pm, ref: Refinement, recon_idx: list[int], opts: ReconOptions,
                            timings: dict[str, float]):
     """recon.principal_point_check on the final adjustment: every held principal point of a view
     whose intrinsics were estimated (not given, not a guess, not freed by the model selection);
-    None when the refinement did not run."""
+    the forward selection's latest tests where it ran (`Refinement.principal_points`: a view it did
+    not reject is not tested again); None when the refinement did not run."""
     from recon.principal_point_check import check_held_principal_points
 
     res = ref.result
     if res is None or not res.ok or opts.optimize_focal:
         return None
+    if ref.principal_points is not None:
+        timings["principal_point_check_s"] = 0.0
+        return ref.principal_points
     t0 = time.perf_counter()
     guessed = guessed_views(views, recon_idx, opts)
     candidates = _held_principal_points(views, recon_idx, guessed, (res.selection or {}).get("decisions") or {})

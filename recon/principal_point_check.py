@@ -142,6 +142,19 @@ class FreedPrincipalPoints:
     cam_to_world: list[np.ndarray]
     steps: list[PrincipalPointCheck] = field(default_factory=list)
 
+    def last_tests(self) -> PrincipalPointCheck:
+        """The held principal points as the selection left them: each view not freed with its
+        latest test (a view not rejected in a step is not tested again, so its test is from that
+        step). Where nothing was freed this is the one step, a test of the final model itself."""
+        latest: dict[int, PrincipalPointTest] = {}
+        untested: dict[int, str] = {}
+        for step in self.steps:
+            latest.update({t.view: t for t in step.tests})
+            untested.update(step.untested)
+        freed = set(self.views)
+        return PrincipalPointCheck([t for v, t in sorted(latest.items()) if v not in freed],
+                                   {v: why for v, why in untested.items() if v not in freed and v not in latest})
+
 
 def free_rejected_principal_points(refined: Any, intrinsics: Sequence[Intrinsics], features: Sequence[Any],
                                    views: Sequence[int], candidates: Sequence[int], guessed: Sequence[int] = ()

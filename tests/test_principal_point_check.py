@@ -150,6 +150,9 @@ def test_forward_selection_frees_the_wrong_principal_points_worst_first_and_no_o
     for v in (0, 1, 3):
         assert freed.intrinsics[v] == held[v]
     assert not freed.steps[-1].rejected  # the last step found nothing more to free
+    # what the status reads: every view still held, with its latest test, none rejected
+    last = freed.last_tests()
+    assert [t.view for t in last.tests] == [0, 1, 3] and not last.rejected and not last.untested
     before = pose_error_report(fixed.cam_to_world, poses).max_rel_rot_deg
     after = pose_error_report(freed.cam_to_world, poses).max_rel_rot_deg
     assert after < 0.3 < 2.0 < before
