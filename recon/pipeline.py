@@ -750,6 +750,15 @@ def _start_self_calibrated_peer(views: list[InputView], work, opts: ReconOptions
     return future
 
 
+def _with_refined_guesses(feat_cams: list[Intrinsics], res, guessed: list[int]) -> list[Intrinsics]:
+    """A copy of `feat_cams` with the guessed views' intrinsics as the adjustment `res` refined them."""
+    cams = list(feat_cams)
+    if res.intrinsics is not None:
+        for k in guessed:
+            cams[k] = res.intrinsics[k]
+    return cams
+
+
 def _self_calibration_stage(views: list[InputView], work, pm, res, feat_cams: list[Intrinsics], recon_idx: list[int],
                             guessed: list[int], opts: ReconOptions, timings: dict[str, float], peer=None):
     """recon.self_calibration on the cue model left by the model selection (guessed views with their
@@ -758,10 +767,7 @@ def _self_calibration_stage(views: list[InputView], work, pm, res, feat_cams: li
     from recon.self_calibration import compare_with_self_calibration
 
     t0 = time.perf_counter()
-    cams = list(feat_cams)
-    if res.intrinsics is not None:
-        for k in guessed:
-            cams[k] = res.intrinsics[k]
+    cams = _with_refined_guesses(feat_cams, res, guessed)
     tested = [k for k in recon_idx if not _is_given(views[k])]
     if peer is not None and len(recon_idx) < len(work):
         peer = None  # views were left out: the alternative is built on the reconstructed ones alone
@@ -950,10 +956,7 @@ def _free_principal_points_stage(views: list[InputView], pm, res, feat_cams: lis
     t0 = time.perf_counter()
     decisions = dict((res.selection or {}).get("decisions") or {})
     candidates = _held_principal_points(views, recon_idx, guessed, decisions)
-    cams = list(feat_cams)
-    if res.intrinsics is not None:
-        for k in guessed:
-            cams[k] = res.intrinsics[k]
+    cams = _with_refined_guesses(feat_cams, res, guessed)
     freed = free_rejected_principal_points(res, cams, pm.features, recon_idx, candidates, guessed)
     timings["free_principal_points_s"] = time.perf_counter() - t0
     if not freed.views:

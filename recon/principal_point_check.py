@@ -16,9 +16,10 @@ between the two fits).
 
 `free_rejected_principal_points` frees them by forward selection, the worst first, as the model
 selection frees focal lengths; the pipeline (`recon.pipeline.refinement`) runs it after the model
-selection and the self-calibrated comparison, then checks the final model again for the pose
-status (`recon.pose_reliability`: a rejected principal point that moves the poses by more than
-1 deg makes them uncertain).
+selection and the self-calibrated comparison, and the pose status reads each held view's latest
+test (`FreedPrincipalPoints.last_tests`; `recon.pose_reliability`: a rejected principal point that
+moves the poses by more than 1 deg makes them uncertain). Where the selection did not run (the cue
+replaced by the self-calibrated intrinsics), the final model is tested once.
 
 Only views whose freed intrinsics the tracks can determine are tested
 (`recon.model_selection.intrinsics_identifiable`: two views never determine a principal point).
@@ -51,10 +52,14 @@ class PrincipalPointTest:
     shift_px: float
     focal_change: float
     pose_gap_deg: float
-    #: the freed fit: the view's intrinsics and every view's pose (cam-to-world), features' resolution
-    freed_intrinsics: Intrinsics | None = None
+    #: the freed fit's pose of every view with tracks (cam-to-world), and the fit itself
     freed_cam_to_world: dict[int, np.ndarray] = field(default_factory=dict)
     freed_fit: Any = field(default=None, repr=False)  # recon.model_selection._Fit of the freed model
+
+    @property
+    def freed_intrinsics(self) -> Intrinsics | None:
+        """The view's intrinsics in the freed fit (features' resolution)."""
+        return None if self.freed_fit is None else self.freed_fit.intrinsics[self.view]
 
     def to_json(self, name: str) -> dict[str, Any]:
         return {"view": name, "statistic": self.test.statistic, "chi2_threshold": self.test.threshold,
@@ -124,7 +129,7 @@ def check_held_principal_points(refined: Any, intrinsics: Sequence[Intrinsics], 
         gap = pose_disagreement({k: base.cam_to_world[k] for k in model_views},
                                 {k: larger.cam_to_world[k] for k in model_views}).max_rel_rot_deg
         out.tests.append(PrincipalPointTest(v, t, float(np.hypot(b.cx - a.cx, b.cy - a.cy)),
-                                            float(b.fx / a.fx - 1.0), float(gap), b,
+                                            float(b.fx / a.fx - 1.0), float(gap),
                                             {k: larger.cam_to_world[k] for k in model_views}, larger))
         logger.info("principal point of view %d: statistic %.1f vs %.1f, shift %.1f px, poses %.2f deg apart",
                     v, t.statistic, t.threshold, out.tests[-1].shift_px, gap)
