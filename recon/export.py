@@ -121,7 +121,7 @@ def write_reconstruction(out: str | Path, result, mesh: str = "bini", seed: int 
         names, full_cams, result.cam_to_world, sources, scene.metric, result.skipped,
         extra={"intrinsics_resolution": INTRINSICS_RESOLUTION}))
     alternative = result.info.get("alternative_cameras")
-    if alternative:  # the other model the tracks fit as well (recon.pipeline.alternative_cameras)
+    if alternative:  # the other model the tracks fit as well (recon.refinement_stage.alternative_cameras)
         n_alt = len(alternative["names"])
         write_json(out / "alternative_cameras.json", cameras_json(
             alternative["names"], alternative["intrinsics"], alternative["cam_to_world"],

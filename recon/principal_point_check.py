@@ -15,7 +15,7 @@ principal-point shift the tracks ask for and how far the poses move (the relativ
 between the two fits).
 
 `free_rejected_principal_points` frees them by forward selection, the worst first, as the model
-selection frees focal lengths; the pipeline (`recon.pipeline.refinement`) runs it after the model
+selection frees focal lengths; the pipeline (`recon.refinement_stage.refinement`) runs it after the model
 selection and the self-calibrated comparison, and the pose status reads each held view's latest
 test (`FreedPrincipalPoints.last_tests`; `recon.pose_reliability`: a rejected principal point that
 moves the poses by more than 1 deg makes them uncertain). Where the selection did not run (the cue

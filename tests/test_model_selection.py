@@ -191,7 +191,8 @@ def test_a_wrong_principal_point_is_freed_and_a_true_off_centre_one_kept():
 def test_the_selection_tests_against_the_cue_precision_not_its_corroborated_confidence():
     """calib.auto reports an uncorroborated multi-view estimate at 0.6 of its precision's
     confidence; the selection's claimed sigma comes from that precision (precision_confidence)."""
-    from recon.pipeline import InputView, _precision_confidence
+    from recon.pipeline import InputView
+    from recon.refinement_stage import _precision_confidence
 
     view = InputView("a.png", None, np.zeros((4, 4, 3)), source="multiview+refined", confidence=0.51,
                      candidates={"multiview": {"intrinsics": {"fx": 900.0}, "confidence": 0.51,

@@ -265,7 +265,8 @@ def test_a_multiview_cue_falls_with_the_replaced_views_of_the_same_estimate():
     """calib's multi-view estimate is one joint adjustment: when the comparison replaces it on the
     views it could test, a view it could not test (the self-calibrating SfM missed it) is left
     with a guess; a view whose cue came from another estimator keeps it."""
-    from recon.pipeline import InputView, _discredited_with_replaced
+    from recon.pipeline import InputView
+    from recon.refinement_stage import _discredited_with_replaced
 
     rgb = np.zeros((240, 320, 3), np.float32)
     cam = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
