@@ -10,18 +10,20 @@ Three statuses, from the checks the refinement ran (nothing here looks at ground
   or an estimated principal point lies so far off the image centre that its viewing direction
   differs from the centre's by more than `AMBIGUOUS_POSES_DEG` (atan(offset / f)): the rotation
   of that camera rests on an estimate that few views constrain well, and a wrong one turns the
-  camera by up to that angle (photos straight from a camera have it near the centre). Or the
-  tracks reject a principal point the poses hold, and freeing it moves the poses by more than
-  `AMBIGUOUS_POSES_DEG` (`recon.principal_point_check`: one view's focal length and principal
-  point freed at a time, a likelihood-ratio test at the model selection's level): a crop the cue
-  did not see. Or the final bundle adjustment could not run (too few tracks consistent with the initial poses): the
-  poses are the initialisation's, which the tracks did not confirm.
+  camera by up to that angle (photos straight from a camera have it near the centre). Or freeing
+  a principal point the poses hold moves the poses by more than `AMBIGUOUS_POSES_DEG`
+  (`recon.principal_point_check`: one view's focal length and principal point freed at a time, a
+  likelihood-ratio test at the model selection's level), whether the tracks reject the held value
+  (a crop the cue did not see) or fit both equally well (the tracks do not determine that
+  principal point, and the poses rest on the held value: the same tie as in the two comparisons).
+  Or the final bundle adjustment could not run (too few tracks consistent with the initial
+  poses): the poses are the initialisation's, which the tracks did not confirm.
 - "unchecked": the cue was held, and no independent self-calibrated reconstruction could be built
   to compare it with (the self-calibrating SfM did not register every view, e.g. two views or wide
   baselines; the comparison was switched off; or every view's intrinsics were given).
 - "checked": the cue (or the self-calibrated intrinsics that replaced it) was compared with an
   independent self-calibrated reconstruction on the same tracks, and neither comparison left an
-  ambiguity, and no held principal point is disputed by the tracks. The reasons name the views
+  ambiguity, and no held principal point, freed, moves the poses by more than `AMBIGUOUS_POSES_DEG`. The reasons name the views
   whose held principal points were tested on the tracks, and those left untested (two views never
   determine one), which the comparison does not test either (the self-calibrated model holds them
   at the centre too).
@@ -141,14 +143,23 @@ def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, 
         reasons.append("the poses rest on principal points estimated off the image centre ("
                        + ", ".join(f"{n}: {a:.1f} deg" for n, a in off_centre.items())
                        + " of viewing direction), which turn those cameras by up to that angle if wrong")
-    disputed = [t for t in (principal_points or {}).get("tests", [])
-                if t.get("rejected") and float(t.get("pose_gap_deg", 0.0)) > AMBIGUOUS_POSES_DEG]
+    moving = [t for t in (principal_points or {}).get("tests", [])
+              if float(t.get("pose_gap_deg", 0.0)) > AMBIGUOUS_POSES_DEG]
+    disputed = [t for t in moving if t.get("rejected")]
     if disputed:
         gaps.extend(float(t["pose_gap_deg"]) for t in disputed)
         reasons.append("the tracks reject the principal points the poses hold ("
                        + ", ".join(f"{t['view']}: freed, it moves {t['shift_px']:.0f} px and the poses by "
                                    f"{t['pose_gap_deg']:.1f} deg" for t in disputed)
                        + "), as a crop the cue did not see would")
+    tied = [t for t in moving if not t.get("rejected")]
+    if tied:
+        gaps.extend(float(t["pose_gap_deg"]) for t in tied)
+        reasons.append("the tracks fit a freed principal point as well as the held one, with poses more than "
+                       f"{AMBIGUOUS_POSES_DEG:g} deg apart ("
+                       + ", ".join(f"{t['view']}: it moves {t['shift_px']:.0f} px and the poses by "
+                                   f"{t['pose_gap_deg']:.1f} deg" for t in tied)
+                       + "): the tracks do not determine it, and the poses rest on the held value")
     gap = max(gaps) if gaps else None
     if reasons:
         return PoseReliability("uncertain", reasons, guessed, gap)
@@ -157,8 +168,8 @@ def assess_pose_reliability(sources: Mapping[str, str], selection: Mapping[str, 
         reasons = [f"the cue was compared with a self-calibrated reconstruction on the same tracks and {what}"]
         tested = {t["view"] for t in (principal_points or {}).get("tests", [])}
         if tested:
-            reasons.append(f"the held principal points of {', '.join(sorted(tested))} were tested on the tracks: none "
-                           f"is rejected with poses more than {AMBIGUOUS_POSES_DEG:g} deg apart")
+            reasons.append(f"the held principal points of {', '.join(sorted(tested))} were tested on the tracks: none, "
+                           f"freed, moves the poses by more than {AMBIGUOUS_POSES_DEG:g} deg")
         centred = [n for n in centred_views(sources, intrinsics) if n not in tested]
         if centred:
             which = "every view" if len(centred) == len(intrinsics or {}) else ", ".join(centred)

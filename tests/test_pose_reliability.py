@@ -120,10 +120,27 @@ def test_a_held_principal_point_the_tracks_reject_makes_the_poses_uncertain_wher
     both = assess_pose_reliability(SOURCES, {"pose_disagreement": _pd(2.5, True)}, _kept(), intrinsics=cams,
                                    principal_points=disputed)
     assert both.disagreement_deg == 3.2 and len(both.reasons) == 2
-    # rejected but the poses barely move, or free to move but not rejected: nothing the poses rest on
-    for tests in ([_pp_test("a.png", True, 0.6)], [_pp_test("a.png", False, 5.0)]):
+    # rejected, or not, but freed the poses barely move: nothing the poses rest on
+    for tests in ([_pp_test("a.png", True, 0.6)], [_pp_test("a.png", False, 0.9)]):
         rel = assess_pose_reliability(SOURCES, None, _kept(), intrinsics=cams, principal_points={"tests": tests})
         assert rel.status == "checked"
+
+
+def test_a_principal_point_the_tracks_do_not_determine_makes_the_poses_uncertain_where_it_moves_them():
+    """Not rejected, but freed it fits as well with poses 5 deg apart: the same tie as in the two
+    comparisons, whose disagreement bounds the error from below."""
+    centred = Intrinsics.centred(800.0, 640, 480)
+    cams = {"a.png": centred, "b.png": centred}
+    tied = {"tests": [_pp_test("a.png", False, 5.0, shift_px=120.0), _pp_test("b.png", False, 0.3)]}
+    rel = assess_pose_reliability(SOURCES, None, _kept(), intrinsics=cams, principal_points=tied)
+    assert rel.status == "uncertain" and rel.disagreement_deg == 5.0 and len(rel.reasons) == 1
+    assert "fit a freed principal point as well as the held one" in rel.reasons[0]
+    assert "a.png: it moves 120 px and the poses by 5.0 deg" in rel.reasons[0] and "b.png" not in rel.reasons[0]
+    # beside a rejected one, each is named under its own reason; the larger gap is the lower bound
+    both = {"tests": [_pp_test("a.png", False, 5.0), _pp_test("b.png", True, 2.0)]}
+    rel = assess_pose_reliability(SOURCES, None, _kept(), intrinsics=cams, principal_points=both)
+    assert rel.status == "uncertain" and rel.disagreement_deg == 5.0 and len(rel.reasons) == 2
+    assert "b.png: freed" in rel.reasons[0] and "a.png: it moves" in rel.reasons[1]
 
 
 def test_checked_poses_name_the_principal_points_tested_and_those_left_untested():
