@@ -29,10 +29,11 @@ Three statuses, from the checks the refinement ran (nothing here looks at ground
   at the centre too).
 
 The statuses rank the error, they do not bound it: over the default pose suite (docs/
-pose_ambiguity.md, both zoom protocols) the median max relative-rotation error is 7.6 deg for
-"uncertain", 4.6 deg for "unchecked" and 0.5 deg for "checked" runs (centred: 0.46 deg, 17 % of
-them more than 1 deg off). Two of the 38 checked runs are random-point crops (4.2 and 11.4 deg)
-whose moved principal points the tracks did not reject.
+pose_ambiguity.md, both zoom protocols) the median max relative-rotation error is 7.4 deg for
+"uncertain", 3.2 deg for "unchecked" and 0.38 deg for "checked" runs (30 runs, all centred crops,
+13 % of them more than 1 deg off, the worst 1.35 deg). Before the tied principal-point tests
+counted, 38 runs were checked, the worst 11.4 deg (a random-point crop whose principal point,
+freed, moved the poses by 6.4 deg at no cost in fit).
 """
 
 from __future__ import annotations
