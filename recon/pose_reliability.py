@@ -6,7 +6,9 @@ Three statuses, from the checks the refinement ran (nothing here looks at ground
   field-of-view prior (refined by the tracks alone, which often leave its focal length open); or
   one of the two comparisons found the tracks fitting two models equally well whose poses differ
   by more than `AMBIGUOUS_POSES_DEG` (the model selection with focal lengths freed, or the
-  self-calibrated reconstruction) - the largest such disagreement is a lower bound of the error;
+  self-calibrated reconstruction) - the largest such disagreement is the scale of what the data
+  leave open (either model may be right: over the default pose suite the error exceeds it in 50 of
+  the 79 runs that report one);
   or an estimated principal point lies so far off the image centre that its viewing direction
   differs from the centre's by more than `AMBIGUOUS_POSES_DEG` (atan(offset / f)): the rotation
   of that camera rests on an estimate that few views constrain well, and a wrong one turns the
@@ -23,10 +25,10 @@ Three statuses, from the checks the refinement ran (nothing here looks at ground
   baselines; the comparison was switched off; or every view's intrinsics were given).
 - "checked": the cue (or the self-calibrated intrinsics that replaced it) was compared with an
   independent self-calibrated reconstruction on the same tracks, and neither comparison left an
-  ambiguity, and no held principal point, freed, moves the poses by more than `AMBIGUOUS_POSES_DEG`. The reasons name the views
-  whose held principal points were tested on the tracks, and those left untested (two views never
-  determine one), which the comparison does not test either (the self-calibrated model holds them
-  at the centre too).
+  ambiguity, and no held principal point, freed, moves the poses by more than
+  `AMBIGUOUS_POSES_DEG`. The reasons name the views whose held principal points were tested on
+  the tracks, and those left untested (two views never determine one), which the comparison does
+  not test either (the self-calibrated model holds them at the centre too).
 
 The statuses rank the error, they do not bound it: over the default pose suite (docs/
 pose_ambiguity.md, both zoom protocols) the median max relative-rotation error is 7.4 deg for
@@ -55,8 +57,8 @@ STATUSES = ("checked", "unchecked", "uncertain")
 class PoseReliability:
     """status: one of STATUSES; reasons: why (one line each, for the report); guessed_views: views
     whose intrinsics are the field-of-view prior; disagreement_deg: the largest relative-rotation
-    gap (deg) between two models the tracks fit equally well, a lower bound of the pose error
-    (None when no comparison left an ambiguity)."""
+    gap (deg) between two models the tracks fit equally well, the scale of the pose uncertainty the
+    data leave (not a bound: either model may be right; None when no comparison left an ambiguity)."""
 
     status: str
     reasons: list[str] = field(default_factory=list)

@@ -116,7 +116,7 @@ def test_a_held_principal_point_the_tracks_reject_makes_the_poses_uncertain_wher
     rel = assess_pose_reliability(SOURCES, None, _kept(), intrinsics=cams, principal_points=disputed)
     assert rel.status == "uncertain" and rel.disagreement_deg == 3.2
     assert len(rel.reasons) == 1 and "a.png: freed, it moves 40 px and the poses by 3.2 deg" in rel.reasons[0]
-    # the larger of the gaps is the lower bound, whichever check found it
+    # the larger of the gaps is reported, whichever check found it
     both = assess_pose_reliability(SOURCES, {"pose_disagreement": _pd(2.5, True)}, _kept(), intrinsics=cams,
                                    principal_points=disputed)
     assert both.disagreement_deg == 3.2 and len(both.reasons) == 2
@@ -128,7 +128,7 @@ def test_a_held_principal_point_the_tracks_reject_makes_the_poses_uncertain_wher
 
 def test_a_principal_point_the_tracks_do_not_determine_makes_the_poses_uncertain_where_it_moves_them():
     """Not rejected, but freed it fits as well with poses 5 deg apart: the same tie as in the two
-    comparisons, whose disagreement bounds the error from below."""
+    comparisons, whose disagreement is the scale of what the tracks leave open."""
     centred = Intrinsics.centred(800.0, 640, 480)
     cams = {"a.png": centred, "b.png": centred}
     tied = {"tests": [_pp_test("a.png", False, 5.0, shift_px=120.0), _pp_test("b.png", False, 0.3)]}
@@ -136,7 +136,7 @@ def test_a_principal_point_the_tracks_do_not_determine_makes_the_poses_uncertain
     assert rel.status == "uncertain" and rel.disagreement_deg == 5.0 and len(rel.reasons) == 1
     assert "fit a freed principal point as well as the held one" in rel.reasons[0]
     assert "a.png: it moves 120 px and the poses by 5.0 deg" in rel.reasons[0] and "b.png" not in rel.reasons[0]
-    # beside a rejected one, each is named under its own reason; the larger gap is the lower bound
+    # beside a rejected one, each is named under its own reason; the larger gap is reported
     both = {"tests": [_pp_test("a.png", False, 5.0), _pp_test("b.png", True, 2.0)]}
     rel = assess_pose_reliability(SOURCES, None, _kept(), intrinsics=cams, principal_points=both)
     assert rel.status == "uncertain" and rel.disagreement_deg == 5.0 and len(rel.reasons) == 2
