@@ -15,11 +15,12 @@ principal-point shift the tracks ask for and how far the poses move (the relativ
 between the two fits).
 
 `free_rejected_principal_points` frees them by forward selection, the worst first, as the model
-selection frees focal lengths; the pipeline (`recon.refinement_stage.refinement`) runs it after the model
-selection and the self-calibrated comparison, and the pose status reads each held view's latest
-test (`FreedPrincipalPoints.last_tests`; `recon.pose_reliability`: a rejected principal point that
-moves the poses by more than 1 deg makes them uncertain). Where the selection did not run (the cue
-replaced by the self-calibrated intrinsics), the final model is tested once.
+selection frees focal lengths; the pipeline (`recon.refinement_stage.refinement`) runs it after
+the model selection and the self-calibrated comparison, and the pose status reads each held view's
+latest test (`FreedPrincipalPoints.last_tests`; `recon.pose_reliability`: a held principal point
+whose freeing moves the poses by more than 1 deg makes them uncertain, whether the tracks reject
+it or fit both equally well). Where the selection did not run (the cue replaced by the
+self-calibrated intrinsics), the final model is tested once.
 
 Only views whose freed intrinsics the tracks can determine are tested
 (`recon.model_selection.intrinsics_identifiable`: two views never determine a principal point).

@@ -205,13 +205,26 @@ def _precision_confidence(view: InputView) -> float:
     return float(cand.get("precision_confidence", view.confidence))
 
 
+def _adjust_again(pm, cam_to_world, feat_cams: list[Intrinsics], recon_idx: list[int], guessed: list[int]):
+    """The final adjustment run again from `cam_to_world` with `feat_cams` held (the guessed views
+    free), after a stage changed some views' intrinsics; where it succeeds, the guessed views'
+    refined values go into `feat_cams` (in place). Returns the recon.refine.RefineResult."""
+    from recon.refine import refine_poses
+
+    again = refine_poses(cam_to_world, feat_cams, pm.features, pm.geometries, views=recon_idx,
+                         free_intrinsics_views=guessed)
+    if again.ok and again.intrinsics is not None:
+        for k in guessed:
+            feat_cams[k] = again.intrinsics[k]
+    return again
+
+
 def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[Intrinsics], recon_idx: list[int],
                              guessed: list[int], timings: dict[str, float]):
     """Model selection after the fixed-cue adjustment. Updates `feat_cams` (in place) for the views
     whose cue the tests reject, re-runs the adjustment with them and returns (result, those views).
     The result carries the selection report (`RefineResult.selection`, names instead of indices)."""
     from recon.model_selection import cue_focal_sigma, cue_suspects, select_intrinsics
-    from recon.refine import refine_poses
 
     t0 = time.perf_counter()
     precision = {k: _precision_confidence(views[k]) for k in recon_idx}
@@ -251,12 +264,8 @@ def _select_intrinsics_stage(views: list[InputView], pm, res, feat_cams: list[In
                     "; ".join(f"{views[k].name} focal {100 * sel.per_view[k]['focal_change']:+.1f} %, "
                               f"principal point moved {sel.per_view[k]['principal_point_shift_px']:.1f} px"
                               for k in refined))
-        again = refine_poses(sel.cam_to_world, feat_cams, pm.features, pm.geometries, views=recon_idx,
-                             free_intrinsics_views=guessed)
+        again = _adjust_again(pm, sel.cam_to_world, feat_cams, recon_idx, guessed)
         if again.ok:
-            if again.intrinsics is not None:  # guessed views' refined values
-                for k in guessed:
-                    feat_cams[k] = again.intrinsics[k]
             res = again
         else:
             res.cam_to_world = sel.cam_to_world
@@ -282,7 +291,6 @@ def _free_principal_points_stage(views: list[InputView], pm, res, feat_cams: lis
     `feat_cams` in place, re-runs the adjustment with them and returns (result, freed views, the held
     principal points' latest tests); the selection report's decisions say which views and why."""
     from recon.principal_point_check import free_rejected_principal_points
-    from recon.refine import refine_poses
 
     t0 = time.perf_counter()
     decisions = dict((res.selection or {}).get("decisions") or {})
@@ -294,17 +302,13 @@ def _free_principal_points_stage(views: list[InputView], pm, res, feat_cams: lis
         return res, [], freed.last_tests()
     for k in freed.views:
         feat_cams[k] = freed.intrinsics[k]
-    again = refine_poses(freed.cam_to_world, feat_cams, pm.features, pm.geometries, views=recon_idx,
-                         free_intrinsics_views=guessed)
+    again = _adjust_again(pm, freed.cam_to_world, feat_cams, recon_idx, guessed)
     if not again.ok:
         logger.warning("principal points of %s not freed: the adjustment with them failed (%s)",
                        ", ".join(views[k].name for k in freed.views), again.message)
         for k in freed.views:
             feat_cams[k] = cams[k]
         return res, [], None
-    if again.intrinsics is not None:
-        for k in guessed:
-            feat_cams[k] = again.intrinsics[k]
     steps = [step.to_json({k: views[k].name for k in recon_idx}) for step in freed.steps]
     for k, step in zip(freed.views, freed.steps):
         t = next(t for t in step.tests if t.view == k)
