@@ -424,20 +424,35 @@ def _copy_state(dst: BundleProblem, src: BundleProblem) -> None:
         dst.R_M[:] = src.R_M
 
 
-def intrinsics_covariance(p: BundleProblem, layout: _Layout | None = None) -> np.ndarray:
-    """(N, 3, 3) covariance of (log f, cx, cy) per camera (pixels for c), from the undamped reduced
-    system with the residual variance estimated from the robust inliers; inf for fixed entries."""
-    N = p.n_cams
+def reduced_information(p: BundleProblem, layout: _Layout | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(S, free): the undamped reduced camera system (Gauss-Newton information of the whitened,
+    IRLS-weighted residuals with the points eliminated) over EVERY camera parameter (CAM_DOF per
+    camera, then the Manhattan rotation's 3 when refined), and the mask of the free ones."""
     free = _free_camera_mask(p)
     layout = layout or _Layout.of(p)
     Hcc, gc, Hcp_obs, Hpp, gp, nM = _normal_equations(p, layout)
     Hpp_inv = _inv3(Hpp + 1e-9 * np.eye(3))
     S, _ = _schur(p, Hcc, Hcp_obs, Hpp_inv, layout)
-    free_full = np.concatenate([free.reshape(-1), np.ones(nM, dtype=bool)])
+    return S, np.concatenate([free.reshape(-1), np.ones(nM, dtype=bool)])
+
+
+def parameter_covariance(p: BundleProblem, layout: _Layout | None = None, unidentified_as_inf: bool = False
+                         ) -> np.ndarray:
+    """Covariance of every camera parameter (per camera, CAM_DOF in the order rotation (the left
+    increment w of R <- exp(w) R), translation, log f, cx, cy; then the Manhattan rotation's 3 when
+    refined), from the undamped reduced system (points eliminated) with the residual variance
+    estimated from the robust inliers, never below the stated sigmas; inf for fixed entries, all inf
+    for a degenerate problem. The gauge left by the fixed pose (the scale) is removed by a
+    pseudo-inverse, which leaves gauge-invariant quantities (rotations, intrinsics) exact.
+    `unidentified_as_inf`: a null direction of the system other than the scale gauge (the data do
+    not determine some combination of parameters) makes every parameter it involves inf instead of
+    being projected out (which would understate their variance)."""
+    S, free_full = reduced_information(p, layout)
+    full = np.full((len(free_full), len(free_full)), np.inf)
     Sf = S[np.ix_(free_full, free_full)]
     if not np.all(np.isfinite(Sf)) or np.max(np.abs(np.diag(Sf)), initial=0.0) > 1e60:
         # a degenerate reconstruction (points at a camera centre, overflowing Jacobians): no covariance
-        return np.full((N, 3, 3), np.inf)
+        return full
     # Jacobi scaling before the pseudo-inverse: parameters of very different units (radians,
     # pixels, log focal) and the scale gauge (one null direction) are then handled robustly
     d = np.sqrt(np.clip(np.diag(Sf), 1e-150, 1e150))
@@ -445,19 +460,57 @@ def intrinsics_covariance(p: BundleProblem, layout: _Layout | None = None) -> np
     try:
         evals, evecs = np.linalg.eigh(Sn)
     except np.linalg.LinAlgError:
-        return np.full((N, 3, 3), np.inf)
+        return full
     keep = evals > 1e-10 * max(float(evals.max()), 1e-300)
     cov_f = (evecs[:, keep] / evals[keep]) @ evecs[:, keep].T / np.outer(d, d)
+    unidentified = unidentified_parameters(p, free_full, d, evecs[:, ~keep]) if unidentified_as_inf else None
     r, _ = _point_terms(p)
     rn = np.linalg.norm(r, axis=1)
     inl = rn < 3 * p.robust_scale
     dof = max(1, 2 * int(inl.sum()) - int(free_full.sum()) - 3 * len(p.points))
     s2 = float(np.sum(rn[inl] ** 2) / dof) if inl.any() else 1.0
     s2 = max(s2, 1.0)  # never claim more precision than the stated sigmas (decisions rely on it)
-    full = np.full((len(free_full), len(free_full)), np.inf)
     idx = np.flatnonzero(free_full)
     full[np.ix_(idx, idx)] = cov_f * s2
+    if unidentified is not None and unidentified.any():
+        bad = idx[unidentified]
+        full[bad, :] = np.inf
+        full[:, bad] = np.inf
+    return full
+
+
+def unidentified_parameters(p: BundleProblem, free_full: np.ndarray, d: np.ndarray, null: np.ndarray,
+                  tol: float = 1e-3) -> np.ndarray:
+    """Free parameters (in the order of the free ones) that a null direction of the Jacobi-scaled
+    reduced system other than the scale gauge involves. The scale gauge (the world scaled about the
+    fixed observed camera's centre C, the points with it) moves each translation along t_i + R_i C; in the
+    scaled coordinates that direction is d * v."""
+    if null.shape[1] == 0:
+        return np.zeros(len(d), dtype=bool)
+    fixed = np.flatnonzero(p.fixed_pose & np.isin(np.arange(p.n_cams), p.obs_cam))  # an observed anchor
+    centre = -p.R[fixed[0]].T @ p.t[fixed[0]] if fixed.size else np.zeros(3)
+    gauge = np.zeros(len(free_full))
+    for i in range(p.n_cams):
+        gauge[i * CAM_DOF + 3:i * CAM_DOF + 6] = p.t[i] + p.R[i] @ centre
+    g = gauge[free_full] * d
+    norm = np.linalg.norm(g)
+    if norm > 0:
+        g /= norm
+        null = null - np.outer(g, g @ null)  # the null space less its scale-gauge component
+    u, sv, _ = np.linalg.svd(null, full_matrices=False)
+    extra = u[:, sv > 0.5]  # directions left after removing the gauge
+    return (np.abs(extra) > tol).any(axis=1) if extra.size else np.zeros(len(d), dtype=bool)
+
+
+def intrinsics_covariance(p: BundleProblem, layout: _Layout | None = None) -> np.ndarray:
+    """(N, 3, 3) covariance of (log f, cx, cy) per camera (pixels for c), the intrinsics' blocks of
+    `parameter_covariance`; inf for fixed entries."""
+    N = p.n_cams
+    free = _free_camera_mask(p)
+    full = parameter_covariance(p, layout)
     out = np.full((N, 3, 3), np.inf)
+    if not np.isfinite(full).any():
+        return out
     for i in range(N):
         sl = slice(i * CAM_DOF + 6, i * CAM_DOF + 9)
         block = full[sl, sl].copy()
