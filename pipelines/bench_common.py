@@ -123,6 +123,21 @@ def add_protocol_arguments(p: argparse.ArgumentParser) -> None:
     add_engine_arguments(p)
 
 
+def parse_protocol_args(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse a benchmark's command line (sys.argv when `argv` is None), set up logging, and note
+    whether --seeds / --max-side were given (a suite uses its own values otherwise)."""
+    import sys
+
+    from pipelines._common import setup_logging
+
+    argv_list = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(argv_list)
+    setup_logging(quiet=args.quiet)
+    args.seeds_given = any(a.startswith("--seeds") for a in argv_list)
+    args.max_side_given = any(a.startswith("--max-side") for a in argv_list)
+    return args
+
+
 def add_engine_arguments(p: argparse.ArgumentParser) -> None:
     """--workers / --address: run the benchmark's runs on Ray (pipelines.batch); serial by default."""
     p.add_argument("--workers", type=int, default=None,
@@ -197,14 +212,14 @@ def bench_setting(name: str, seed: int, args: argparse.Namespace, rows: list[str
         for row in rows:
             t0 = time.perf_counter()
             rec: dict[str, Any] = {"dataset": name, "seed": seed, "views": ctx.view_names, "zoom": args.zoom,
-                                   "row": row, "method": ROWS[row], "n_views": len(idx)}
+                                   "row": row, "method": ROWS.get(row, row), "n_views": len(idx)}
             try:
                 line = measure(ctx, row, rec)
             except Exception as exc:  # noqa: BLE001 - one failing run must not end the benchmark
                 rec.update({"registered": 0, "ok": False, "message": f"{type(exc).__name__}: {exc}"})
                 line = f"failed ({rec['message']})"
             rec["seconds"] = time.perf_counter() - t0
-            logger.info("%s seed %d %s: %s", name, seed, ROWS[row], line)
+            logger.info("%s seed %d %s: %s", name, seed, ROWS.get(row, row), line)
             out.append(rec)
     return out
 

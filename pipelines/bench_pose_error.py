@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from pipelines._common import cli_entry, setup_logging
+from pipelines._common import cli_entry
 from pipelines.bench_common import (
     CUE_FILE,
     ROWS,
@@ -39,6 +39,7 @@ from pipelines.bench_common import (
     group_runs,
     make_bench_scene,
     ours_options,
+    parse_protocol_args,
     parse_rows,
     run_all,
     run_suite,
@@ -212,15 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 @cli_entry
 def main(argv: list[str] | None = None) -> int:
-    import sys
-
     from pipelines._common import UserError
 
-    argv_list = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv_list)
-    setup_logging(quiet=args.quiet)
-    args.seeds_given = any(a.startswith("--seeds") for a in argv_list)
-    args.max_side_given = any(a.startswith("--max-side") for a in argv_list)
+    args = parse_protocol_args(build_parser(), argv)
     default_rows = SUITE_ROWS if args.suite else list(INTRINSICS_ROWS[args.intrinsics])
     rows = parse_rows(args.methods.split(",") if args.methods else default_rows, args.no_peer)
     if args.suite:

@@ -1,0 +1,208 @@
+"""What the feature tracks alone can determine: first-order (Cramer-Rao) bounds on the poses and
+intrinsics at the TRUE cameras.
+
+A benchmark run says how far one estimate landed; it does not say whether any estimator could have
+done better with the same data. This module answers that for a set of views with known cameras:
+the tracks are triangulated with the true cameras, and the bundle adjustment's Gauss-Newton
+information at that point (points eliminated, pose 0 fixed, the scale gauge removed by a
+pseudo-inverse: `calib.bundle.parameter_covariance`) is inverted with three freedoms:
+
+- "intrinsics held": the true K known (what a perfect cue gives);
+- "focal free": every focal length unknown, principal points known (a centred crop whose cue holds
+  the principal point at the image centre);
+- "focal and principal point free": what the tracks determine on their own (a random-point crop,
+  whose principal point no single-view cue in the project recovers).
+
+The standard deviation of each relative rotation (the RMS angle of w_j - R_ij w_i, R_ij the
+relative rotation, w the camera-frame increments of R <- exp(w) R) is, to first order, a lower
+bound on the accuracy of ANY unbiased estimator from these tracks with that freedom; where it is
+several degrees, no choice between models on the tracks reaches a 1-2 deg target there, and the
+information must come from the cue. A principal-point shift of d px trades against a rotation of
+about d / f, so free principal points typically leave rotations open by degrees. Where the data
+do not determine some combination of the free parameters at all (two views with free principal
+points, two cameras whose optical axes meet with free focal lengths - Bougnoux's singularity -,
+cameras all aimed at one point: critical motions for self-calibration), the bound is inf rather
+than that direction being projected out (`calib.bundle.parameter_covariance(unidentified_as_inf=True)`).
+
+Residual sigma: the residual RMS at the true cameras (degrees of freedom counted, at least
+`sigma_px`): keypoint noise plus the ground truth's own error, so the bounds err on the large side
+where the ground truth is imperfect; every bound scales linearly with it, their ratios do not. Outliers are removed by the
+true cameras (observations more than `max_error_px` off): the bound assumes perfect outlier
+rejection, so it is optimistic, never pessimistic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from calib.bundle import CAM_DOF, BundleProblem, parameter_covariance, point_residuals_px, solve
+from calib.camera import Intrinsics
+from recon.features import Features
+
+#: the freedoms compared: label -> (focal lengths free, principal points free)
+FREEDOMS: dict[str, tuple[bool, bool]] = {
+    "intrinsics held": (False, False),
+    "focal free": (True, False),
+    "focal and principal point free": (True, True),
+}
+
+
+@dataclass
+class PoseBound:
+    """First-order standard deviations under one freedom. rotation_sd_deg: per view pair (i, j),
+    i < j, the RMS relative rotation angle (deg); focal_sd: per view, of log f (relative);
+    principal_point_sd_px: per view, the larger axis of the principal point's 1-sigma ellipse (px);
+    nan where the quantity is held."""
+
+    freedom: str
+    rotation_sd_deg: dict[tuple[int, int], float]
+    focal_sd: dict[int, float] = field(default_factory=dict)
+    principal_point_sd_px: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def max_rotation_sd_deg(self) -> float:
+        return max(self.rotation_sd_deg.values(), default=float("nan"))
+
+    def to_json(self, names: Sequence[str] | None = None) -> dict[str, Any]:
+        name = (lambda k: names[k]) if names else str  # noqa: E731
+        return {"freedom": self.freedom, "max_rotation_sd_deg": self.max_rotation_sd_deg,
+                "rotation_sd_deg": {f"{name(i)}-{name(j)}": v for (i, j), v in self.rotation_sd_deg.items()},
+                "focal_sd": {name(k): v for k, v in self.focal_sd.items()},
+                "principal_point_sd_px": {name(k): v for k, v in self.principal_point_sd_px.items()}}
+
+
+def problem_at_cameras(tracks: Sequence[np.ndarray], features: Sequence[Features], intrinsics: Sequence[Intrinsics],
+                       cam_to_world: Sequence[np.ndarray], sigma_px: float = 0.05,
+                       max_error_px: float = 2.0) -> tuple[BundleProblem, int]:
+    """A bundle problem at the given cameras (square pixels: fx is the focal) over `tracks`
+    ((L, 2) arrays of (view, keypoint)), triangulated with those cameras; observations more than
+    `max_error_px` off are dropped, then the points (only) are adjusted. Returns (problem, number of
+    tracks kept). Poses are camera-to-world (OpenCV axes); pixels at the features' resolution."""
+    from recon.refine import triangulate_tracks
+
+    kept, pts = triangulate_tracks(tracks, features, intrinsics, cam_to_world, max_error_px=max_error_px,
+                                   min_angle_deg=1.0)
+    if len(kept) < 10:
+        raise ValueError(f"too few tracks consistent with the cameras ({len(kept)})")
+    w2c = [np.linalg.inv(np.asarray(T, np.float64)) for T in cam_to_world]
+    obs_cam = np.concatenate([tr[:, 0] for tr in kept]).astype(np.int64)
+    obs_pt = np.concatenate([np.full(len(tr), n) for n, tr in enumerate(kept)]).astype(np.int64)
+    obs_uv = np.concatenate([features[int(v)].keypoints[int(kp)][None] for tr in kept for v, kp in tr])
+    n = len(cam_to_world)
+    p = BundleProblem(
+        R=np.stack([T[:3, :3] for T in w2c]), t=np.stack([T[:3, 3] for T in w2c]),
+        f=np.array([float(k.fx) for k in intrinsics]), c=np.array([[k.cx, k.cy] for k in intrinsics], np.float64),
+        points=np.asarray(pts, np.float64).copy(), obs_cam=obs_cam, obs_pt=obs_pt, obs_uv=obs_uv.astype(np.float64),
+        refine_f=np.zeros(n, bool), refine_c=np.zeros(n, bool), fixed_pose=np.ones(n, bool),
+        sigma_point=max(float(sigma_px), 0.5))
+    solve(p, max_iterations=10)  # every camera fixed: the points move to their optimum
+    # the residual sigma (degrees of freedom counted) sets the whitening and the robust scale
+    r = point_residuals_px(p)
+    inl = r < 3.0 * p.robust_scale * p.sigma_point
+    dof = max(1, 2 * int(inl.sum()) - 3 * len(p.points))
+    p.sigma_point = max(float(sigma_px), float(np.sqrt(np.sum(r[inl] ** 2) / dof)))
+    solve(p, max_iterations=10)
+    return p, len(kept)
+
+
+def pose_bound(problem: BundleProblem, freedom: str, views: Sequence[int] | None = None) -> PoseBound:
+    """First-order standard deviations of the relative rotations and the free intrinsics of
+    `problem` (at its current state) with `freedom` (a key of FREEDOMS), the first observed pose
+    fixed (cameras without observations held). `views` restricts the pairs reported (default all
+    cameras)."""
+    refine_f, refine_c = FREEDOMS[freedom]
+    n = problem.n_cams
+    p = problem.copy()
+    observed = np.isin(np.arange(n), p.obs_cam)  # a camera without observations stays as it is
+    p.refine_f[:] = refine_f & observed
+    p.refine_c[:] = refine_c & observed
+    p.fixed_pose[:] = ~observed
+    p.fixed_pose[int(np.flatnonzero(observed)[0])] = True
+    cov = parameter_covariance(p, unidentified_as_inf=True)
+    views = list(range(n)) if views is None else [int(v) for v in views]
+
+    def block(i: int, j: int, a: int, b: int) -> np.ndarray:
+        return cov[i * CAM_DOF + a:i * CAM_DOF + b, j * CAM_DOF + a:j * CAM_DOF + b]
+
+    def rot(i: int, j: int) -> np.ndarray:  # the rotation increments' covariance (zero for the fixed pose)
+        return np.zeros((3, 3)) if p.fixed_pose[i] or p.fixed_pose[j] else block(i, j, 0, 3)
+
+    out = PoseBound(freedom, {})
+    for a, i in enumerate(views):
+        for j in views[a + 1:]:
+            blocks = (rot(j, j), rot(i, i), rot(j, i), rot(i, j))
+            if not all(np.isfinite(b).all() for b in blocks):
+                out.rotation_sd_deg[(i, j)] = float("inf")
+                continue
+            Rij = p.R[j] @ p.R[i].T
+            c = blocks[0] + Rij @ blocks[1] @ Rij.T - blocks[2] @ Rij.T - Rij @ blocks[3]
+            out.rotation_sd_deg[(i, j)] = float(np.degrees(np.sqrt(max(np.trace(c), 0.0))))
+    for i in views:
+        if refine_f:
+            v = cov[i * CAM_DOF + 6, i * CAM_DOF + 6]
+            out.focal_sd[i] = float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else float("inf")
+        if refine_c:
+            c = block(i, i, 7, 9)
+            out.principal_point_sd_px[i] = float(np.sqrt(np.linalg.eigvalsh(c).max())) if np.isfinite(c).all() \
+                else float("inf")
+    return out
+
+
+def pose_bounds(problem: BundleProblem, views: Sequence[int] | None = None) -> dict[str, PoseBound]:
+    """`pose_bound` for every freedom of FREEDOMS."""
+    return {label: pose_bound(problem, label, views) for label in FREEDOMS}
+
+
+def centre_bias(problem: BundleProblem, centres: np.ndarray, freedom: str = "focal free",
+                views: Sequence[int] | None = None) -> dict[tuple[int, int], float]:
+    """First-order bias of each relative rotation (deg, per view pair i < j) when every principal
+    point is held at `centres` ((N, 2) px, e.g. the image centres) instead of its value in
+    `problem` (the truth), with `freedom`'s focal lengths free (its principal points must be held):
+    the adjustment's shift of the other parameters, d_a = -S_aa^+ S_ab d_b for the principal-point
+    change d_b, from the reduced information S (`calib.bundle.reduced_information`). This is what a
+    self-calibration that assumes centred principal points (pycolmap's, or a cue held at the centre)
+    turns the cameras by, before any noise; inf where the freed parameters are not determined."""
+    from calib.bundle import reduced_information, unidentified_parameters
+
+    refine_f, refine_c = FREEDOMS[freedom]
+    if refine_c:
+        raise ValueError("centre_bias: the freedom must hold the principal points")
+    n = problem.n_cams
+    p = problem.copy()
+    observed = np.isin(np.arange(n), p.obs_cam)
+    p.refine_f[:] = refine_f & observed
+    p.refine_c[:] = observed  # in the system, to have their columns; they are the perturbed block
+    p.fixed_pose[:] = ~observed
+    p.fixed_pose[int(np.flatnonzero(observed)[0])] = True
+    S, free = reduced_information(p)
+    pp_cols = np.zeros(len(free), bool)
+    for i in np.flatnonzero(observed):
+        pp_cols[i * CAM_DOF + 7:i * CAM_DOF + 9] = True
+    a = free & ~pp_cols
+    b = free & pp_cols
+    db = np.zeros(len(free))
+    for i in np.flatnonzero(observed):
+        db[i * CAM_DOF + 7:i * CAM_DOF + 9] = np.asarray(centres[i], np.float64) - p.c[i]
+    Saa = S[np.ix_(a, a)]
+    rhs = -S[np.ix_(a, b)] @ db[b]
+    d = np.sqrt(np.clip(np.diag(Saa), 1e-150, 1e150))
+    evals, evecs = np.linalg.eigh(Saa / np.outer(d, d))
+    keep = evals > 1e-10 * max(float(evals.max()), 1e-300)
+    da = np.zeros(len(free))
+    da[a] = (evecs[:, keep] @ ((evecs[:, keep].T @ (rhs / d)) / evals[keep])) / d
+    undetermined = np.zeros(len(free), bool)  # parameters a null direction other than the scale involves
+    undetermined[a] = unidentified_parameters(p, a, d, evecs[:, ~keep])
+    views = [int(v) for v in (np.flatnonzero(observed) if views is None else views)]
+    out: dict[tuple[int, int], float] = {}
+    for k, i in enumerate(views):
+        for j in views[k + 1:]:
+            if undetermined[i * CAM_DOF:i * CAM_DOF + 3].any() or undetermined[j * CAM_DOF:j * CAM_DOF + 3].any():
+                out[(i, j)] = float("inf")
+                continue
+            wi, wj = da[i * CAM_DOF:i * CAM_DOF + 3], da[j * CAM_DOF:j * CAM_DOF + 3]
+            Rij = p.R[j] @ p.R[i].T
+            out[(i, j)] = float(np.degrees(np.linalg.norm(wj - Rij @ wi)))
+    return out
