@@ -119,13 +119,15 @@ def markdown_table(rows: list[dict[str, Any]], title: str,
                    measured: dict[str, dict[str, float]] | None = None) -> str:
     freedoms = list(FREEDOMS)
 
-    def f(x: float) -> str:
-        return "-" if x is None or not np.isfinite(x) else (f"{x:.2f}" if x < 100 else f"{x:.0f}")
+    def f(x: float | None) -> str:
+        if x is None or np.isnan(x):
+            return "-"
+        return "inf" if np.isinf(x) else (f"{x:.2f}" if x < 100 else f"{x:.0f}")
 
     extra = list(COMPARED_ROWS) if measured else []
     lines = [title, "", "First-order sd of the relative rotations at the true cameras, largest pair of a run (deg), "
              "and the first-order bias of a self-calibration that holds every principal point at the image "
-             "centre (focal lengths free): median / worst run" + ("; beside them the pose suite's measured max relative-rotation error, median "
+             "centre (focal lengths free): median / worst run (inf: not determined by the tracks; -: no run)" + ("; beside them the pose suite's measured max relative-rotation error, median "
                                      "over the runs with a model (deg)" if measured else "") + ".", "",
              "| setting | runs | views with tracks (worst run) | " + " | ".join(freedoms)
              + " | principal point sd, median (px) | bias of centred principal points, focal free |"
