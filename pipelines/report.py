@@ -198,6 +198,14 @@ def report_markdown(rep: dict[str, Any]) -> str:
     if poses:  # recon.pose_reliability: what the pipeline's own checks say of the poses
         lines += [f"Poses **{poses['status']}**" + (f": {'; '.join(poses['reasons'])}." if poses["reasons"] else "."),
                   ""]
+        pps = poses.get("principal_point_sensitivity")
+        if pps:  # recon.identifiability.PrincipalPointSensitivity
+            turn = pps["deg_per_px"]
+            lines += ["A held principal point off by 1 px turns the poses by up to "
+                      + (f"{turn:.3f} deg" if turn is not None and np.isfinite(turn) else "an undetermined angle")
+                      + f" ({pps['view']}); the tracks "
+                      + ("determine" if pps["principal_points_determined"] else "do **not** determine")
+                      + " the estimated principal points.", ""]
         if rep.get("alternative_cameras"):
             lines += [f"The other model is in `{rep['alternative_cameras']}` (same format as cameras.json).", ""]
     gt = rep.get("ground_truth", {})

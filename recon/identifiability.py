@@ -87,17 +87,7 @@ def problem_at_cameras(tracks: Sequence[np.ndarray], features: Sequence[Features
                                    min_angle_deg=1.0)
     if len(kept) < 10:
         raise ValueError(f"too few tracks consistent with the cameras ({len(kept)})")
-    w2c = [np.linalg.inv(np.asarray(T, np.float64)) for T in cam_to_world]
-    obs_cam = np.concatenate([tr[:, 0] for tr in kept]).astype(np.int64)
-    obs_pt = np.concatenate([np.full(len(tr), n) for n, tr in enumerate(kept)]).astype(np.int64)
-    obs_uv = np.concatenate([features[int(v)].keypoints[int(kp)][None] for tr in kept for v, kp in tr])
-    n = len(cam_to_world)
-    p = BundleProblem(
-        R=np.stack([T[:3, :3] for T in w2c]), t=np.stack([T[:3, 3] for T in w2c]),
-        f=np.array([float(k.fx) for k in intrinsics]), c=np.array([[k.cx, k.cy] for k in intrinsics], np.float64),
-        points=np.asarray(pts, np.float64).copy(), obs_cam=obs_cam, obs_pt=obs_pt, obs_uv=obs_uv.astype(np.float64),
-        refine_f=np.zeros(n, bool), refine_c=np.zeros(n, bool), fixed_pose=np.ones(n, bool),
-        sigma_point=max(float(sigma_px), 0.5))
+    p = problem_at_model(kept, pts, features, intrinsics, cam_to_world, max(float(sigma_px), 0.5))
     solve(p, max_iterations=10)  # every camera fixed: the points move to their optimum
     # the residual sigma (degrees of freedom counted) sets the whitening and the robust scale
     r = point_residuals_px(p)
@@ -108,17 +98,38 @@ def problem_at_cameras(tracks: Sequence[np.ndarray], features: Sequence[Features
     return p, len(kept)
 
 
-def pose_bound(problem: BundleProblem, freedom: str, views: Sequence[int] | None = None) -> PoseBound:
+def problem_at_model(tracks: Sequence[np.ndarray], points: np.ndarray, features: Sequence[Features],
+                     intrinsics: Sequence[Intrinsics], cam_to_world: Sequence[np.ndarray],
+                     sigma_px: float = 0.5) -> BundleProblem:
+    """A bundle problem at a model as it is: `tracks` ((L, 2) arrays of (view, keypoint)) with their
+    world `points`, the cameras as given (square pixels: fx is the focal; cam-to-world, OpenCV
+    axes), every camera held (set refine_f / refine_c / fixed_pose to use it)."""
+    w2c = [np.linalg.inv(np.asarray(T, np.float64)) for T in cam_to_world]
+    obs_cam = np.concatenate([tr[:, 0] for tr in tracks]).astype(np.int64)
+    obs_pt = np.concatenate([np.full(len(tr), n) for n, tr in enumerate(tracks)]).astype(np.int64)
+    obs_uv = np.concatenate([features[int(v)].keypoints[int(kp)][None] for tr in tracks for v, kp in tr])
+    n = len(cam_to_world)
+    return BundleProblem(
+        R=np.stack([T[:3, :3] for T in w2c]), t=np.stack([T[:3, 3] for T in w2c]),
+        f=np.array([float(k.fx) for k in intrinsics]), c=np.array([[k.cx, k.cy] for k in intrinsics], np.float64),
+        points=np.asarray(points, np.float64).reshape(-1, 3).copy(), obs_cam=obs_cam, obs_pt=obs_pt,
+        obs_uv=obs_uv.astype(np.float64), refine_f=np.zeros(n, bool), refine_c=np.zeros(n, bool),
+        fixed_pose=np.ones(n, bool), sigma_point=float(sigma_px))
+
+
+def pose_bound(problem: BundleProblem, freedom: str, views: Sequence[int] | None = None,
+               free_views: Sequence[int] | None = None) -> PoseBound:
     """First-order standard deviations of the relative rotations and the free intrinsics of
-    `problem` (at its current state) with `freedom` (a key of FREEDOMS), the first observed pose
-    fixed (cameras without observations held). `views` restricts the pairs reported (default all
-    cameras)."""
+    `problem` (at its current state) with `freedom` (a key of FREEDOMS) for `free_views` (default
+    every camera; the others' intrinsics held), the first observed pose fixed (cameras without
+    observations held). `views` restricts the pairs reported (default all cameras)."""
     refine_f, refine_c = FREEDOMS[freedom]
     n = problem.n_cams
     p = problem.copy()
     observed = np.isin(np.arange(n), p.obs_cam)  # a camera without observations stays as it is
-    p.refine_f[:] = refine_f & observed
-    p.refine_c[:] = refine_c & observed
+    chosen = np.ones(n, bool) if free_views is None else np.isin(np.arange(n), [int(v) for v in free_views])
+    p.refine_f[:] = refine_f & observed & chosen
+    p.refine_c[:] = refine_c & observed & chosen
     p.fixed_pose[:] = ~observed
     p.fixed_pose[int(np.flatnonzero(observed)[0])] = True
     cov = parameter_covariance(p, unidentified_as_inf=True)
@@ -141,6 +152,8 @@ def pose_bound(problem: BundleProblem, freedom: str, views: Sequence[int] | None
             c = blocks[0] + Rij @ blocks[1] @ Rij.T - blocks[2] @ Rij.T - Rij @ blocks[3]
             out.rotation_sd_deg[(i, j)] = float(np.degrees(np.sqrt(max(np.trace(c), 0.0))))
     for i in views:
+        if not chosen[i]:
+            continue
         if refine_f:
             v = cov[i * CAM_DOF + 6, i * CAM_DOF + 6]
             out.focal_sd[i] = float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else float("inf")
@@ -156,6 +169,45 @@ def pose_bounds(problem: BundleProblem, views: Sequence[int] | None = None) -> d
     return {label: pose_bound(problem, label, views) for label in FREEDOMS}
 
 
+def _principal_point_response(problem: BundleProblem, free_focal: np.ndarray, free_pp: np.ndarray):
+    """The first-order response of the adjustment to the held principal points: (p, response,
+    undetermined, held) with `response` (len(params), 2 * len(held)) the shift of every camera
+    parameter per px of each held principal point's x and y (d_a = -S_aa^+ S_ab d_b, the reduced
+    information S of `calib.bundle.reduced_information`, poses free but the first observed one),
+    `undetermined` the parameters a null direction other than the scale involves, `held` the
+    cameras whose principal points are perturbed (observed and not free). Cameras without
+    observations stay as they are."""
+    from calib.bundle import reduced_information, unidentified_parameters
+
+    n = problem.n_cams
+    p = problem.copy()
+    observed = np.isin(np.arange(n), p.obs_cam)
+    p.refine_f[:] = np.asarray(free_focal, bool) & observed
+    p.refine_c[:] = observed  # every observed principal point in the system: the held ones are the perturbed block
+    p.fixed_pose[:] = ~observed
+    p.fixed_pose[int(np.flatnonzero(observed)[0])] = True
+    S, free = reduced_information(p)
+    held = [int(i) for i in np.flatnonzero(observed & ~np.asarray(free_pp, bool))]
+    b_cols = [i * CAM_DOF + k for i in held for k in (7, 8)]
+    b = np.zeros(len(free), bool)
+    b[b_cols] = True
+    a = free & ~b
+    Saa = S[np.ix_(a, a)]
+    d = np.sqrt(np.clip(np.diag(Saa), 1e-150, 1e150))
+    evals, evecs = np.linalg.eigh(Saa / np.outer(d, d))
+    keep = evals > 1e-10 * max(float(evals.max()), 1e-300)
+    rhs = -S[np.ix_(a, np.array(b_cols, dtype=int))] if b_cols else np.zeros((int(a.sum()), 0))
+    response = np.zeros((len(free), len(b_cols)))
+    response[a] = (evecs[:, keep] @ ((evecs[:, keep].T @ (rhs / d[:, None])) / evals[keep][:, None])) / d[:, None]
+    undetermined = np.zeros(len(free), bool)
+    undetermined[a] = unidentified_parameters(p, a, d, evecs[:, ~keep])
+    return p, response, undetermined, held
+
+
+def _rotation_rows(i: int) -> slice:
+    return slice(i * CAM_DOF, i * CAM_DOF + 3)
+
+
 def centre_bias(problem: BundleProblem, centres: np.ndarray, freedom: str = "focal free",
                 views: Sequence[int] | None = None) -> dict[tuple[int, int], float]:
     """First-order bias of each relative rotation (deg, per view pair i < j) when every principal
@@ -165,44 +217,92 @@ def centre_bias(problem: BundleProblem, centres: np.ndarray, freedom: str = "foc
     change d_b, from the reduced information S (`calib.bundle.reduced_information`). This is what a
     self-calibration that assumes centred principal points (pycolmap's, or a cue held at the centre)
     turns the cameras by, before any noise; inf where the freed parameters are not determined."""
-    from calib.bundle import reduced_information, unidentified_parameters
-
     refine_f, refine_c = FREEDOMS[freedom]
     if refine_c:
         raise ValueError("centre_bias: the freedom must hold the principal points")
     n = problem.n_cams
-    p = problem.copy()
-    observed = np.isin(np.arange(n), p.obs_cam)
-    p.refine_f[:] = refine_f & observed
-    p.refine_c[:] = observed  # in the system, to have their columns; they are the perturbed block
-    p.fixed_pose[:] = ~observed
-    p.fixed_pose[int(np.flatnonzero(observed)[0])] = True
-    S, free = reduced_information(p)
-    pp_cols = np.zeros(len(free), bool)
-    for i in np.flatnonzero(observed):
-        pp_cols[i * CAM_DOF + 7:i * CAM_DOF + 9] = True
-    a = free & ~pp_cols
-    b = free & pp_cols
-    db = np.zeros(len(free))
-    for i in np.flatnonzero(observed):
-        db[i * CAM_DOF + 7:i * CAM_DOF + 9] = np.asarray(centres[i], np.float64) - p.c[i]
-    Saa = S[np.ix_(a, a)]
-    rhs = -S[np.ix_(a, b)] @ db[b]
-    d = np.sqrt(np.clip(np.diag(Saa), 1e-150, 1e150))
-    evals, evecs = np.linalg.eigh(Saa / np.outer(d, d))
-    keep = evals > 1e-10 * max(float(evals.max()), 1e-300)
-    da = np.zeros(len(free))
-    da[a] = (evecs[:, keep] @ ((evecs[:, keep].T @ (rhs / d)) / evals[keep])) / d
-    undetermined = np.zeros(len(free), bool)  # parameters a null direction other than the scale involves
-    undetermined[a] = unidentified_parameters(p, a, d, evecs[:, ~keep])
-    views = [int(v) for v in (np.flatnonzero(observed) if views is None else views)]
+    p, response, undetermined, held = _principal_point_response(problem, np.full(n, refine_f), np.zeros(n, bool))
+    db = np.concatenate([np.asarray(centres[i], np.float64) - p.c[i] for i in held])
+    da = response @ db
+    views = [int(v) for v in (held if views is None else views)]
     out: dict[tuple[int, int], float] = {}
     for k, i in enumerate(views):
         for j in views[k + 1:]:
-            if undetermined[i * CAM_DOF:i * CAM_DOF + 3].any() or undetermined[j * CAM_DOF:j * CAM_DOF + 3].any():
+            if undetermined[_rotation_rows(i)].any() or undetermined[_rotation_rows(j)].any():
                 out[(i, j)] = float("inf")
                 continue
-            wi, wj = da[i * CAM_DOF:i * CAM_DOF + 3], da[j * CAM_DOF:j * CAM_DOF + 3]
             Rij = p.R[j] @ p.R[i].T
-            out[(i, j)] = float(np.degrees(np.linalg.norm(wj - Rij @ wi)))
+            out[(i, j)] = float(np.degrees(np.linalg.norm(da[_rotation_rows(j)] - Rij @ da[_rotation_rows(i)])))
     return out
+
+
+def principal_point_sensitivity(problem: BundleProblem, free_views: Sequence[int] = ()) -> tuple[float, int | None]:
+    """How far the poses rest on the held principal points: the largest turn (deg) of a relative
+    rotation per px of ONE held principal point's error, in its worst direction, with the rest of
+    the adjustment following (first order; `free_views` have their focal length and principal
+    point free, the others are held). Returns (deg per px, that view), (inf, view) where the
+    rotations are not determined, (nan, None) with no held principal point."""
+    n = problem.n_cams
+    free = np.zeros(n, bool)
+    free[[int(v) for v in free_views]] = True
+    p, response, undetermined, held = _principal_point_response(problem, free, free)
+    observed = [int(i) for i in np.flatnonzero(np.isin(np.arange(n), p.obs_cam))]
+    worst, worst_view = float("nan"), None
+    for col, v in enumerate(held):
+        cols = response[:, 2 * col:2 * col + 2]
+        for k, i in enumerate(observed):
+            for j in observed[k + 1:]:
+                if undetermined[_rotation_rows(i)].any() or undetermined[_rotation_rows(j)].any():
+                    turn = float("inf")
+                else:
+                    Rij = p.R[j] @ p.R[i].T
+                    turn = float(np.degrees(np.linalg.norm(cols[_rotation_rows(j)] - Rij @ cols[_rotation_rows(i)], 2)))
+                if not turn <= worst:  # also replaces the initial nan
+                    worst, worst_view = turn, v
+    return worst, worst_view
+
+
+@dataclass
+class PrincipalPointSensitivity:
+    """How far a reconstruction's poses rest on its held principal points (first order, at the
+    model itself - no ground truth): `deg_per_px`, the largest turn of a relative rotation per px
+    of one held principal point's error (worst view `view`, worst direction); `determined`, whether
+    the tracks would determine the rotations with every estimated principal point (and focal
+    length) free - False means they carry no information on those principal points, and the
+    poses are only as right as the principal points held."""
+
+    deg_per_px: float
+    view: str | None
+    determined: bool
+
+    def to_json(self) -> dict[str, Any]:
+        return {"deg_per_px": self.deg_per_px, "view": self.view, "principal_points_determined": self.determined}
+
+    def summary(self) -> str:
+        turn = "undetermined" if not np.isfinite(self.deg_per_px) else f"{self.deg_per_px:.3f} deg"
+        return (f"a held principal point off by 1 px turns the poses by up to {turn} ({self.view}); the tracks "
+                + ("determine" if self.determined else "do not determine") + " the estimated principal points")
+
+
+def assess_principal_point_sensitivity(refined: Any, features: Sequence[Features], intrinsics: Sequence[Intrinsics],
+                                       names: Sequence[str], free_views: Sequence[int] = (),
+                                       estimated_views: Sequence[int] = ()) -> PrincipalPointSensitivity | None:
+    """`principal_point_sensitivity` at a final adjustment `refined` (recon.refine.RefineResult:
+    poses in the features' order, the surviving tracks and their points); intrinsics at the
+    features' resolution; free_views: views whose focal length and principal point the adjustment
+    refines (guesses); estimated_views: views whose intrinsics were not given. None with too few
+    tracks or no held principal point."""
+    tracks = list(getattr(refined, "tracks", None) or [])
+    if len(tracks) < 10:
+        return None
+    problem = problem_at_model(tracks, refined.points, features, intrinsics, refined.cam_to_world)
+    per_px, view = principal_point_sensitivity(problem, free_views)
+    if view is None:
+        return None
+    open_views = sorted(set(int(v) for v in estimated_views) | set(int(v) for v in free_views))
+    determined = True
+    if open_views:
+        seen = [int(k) for k in np.unique(problem.obs_cam)]
+        bound = pose_bound(problem, "focal and principal point free", seen, free_views=open_views)
+        determined = bool(np.isfinite(bound.max_rotation_sd_deg))
+    return PrincipalPointSensitivity(float(per_px), names[view], determined)

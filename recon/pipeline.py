@@ -32,6 +32,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from calib.camera import Intrinsics
+from calib.registry import base_source, is_given_source
 from recon.inputs import InputView, ReconOptions
 from recon.pose_reliability import PoseReliability, assess_pose_reliability
 from recon.refinement_stage import (
@@ -767,8 +768,34 @@ def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,
         principal_points=result.info.get("principal_point_check"))
     log = logger.warning if result.pose_reliability.status == "uncertain" else logger.info
     log("%s", result.pose_reliability.summary())
+    t0 = time.perf_counter()
+    sensitivity = _principal_point_sensitivity(result)
+    result.timings["principal_point_sensitivity_s"] = time.perf_counter() - t0
+    if sensitivity is not None:
+        result.pose_reliability.principal_point_sensitivity = sensitivity.to_json()
+        logger.info("%s", sensitivity.summary())
     result.info["num_input_images"] = len(views) + len([n for n in skipped if n not in {v.name for v in views}])
     return result
+
+
+def _principal_point_sensitivity(result: Reconstruction):
+    """recon.identifiability.assess_principal_point_sensitivity at the final adjustment (None where
+    it did not run); a failure here is logged, never fatal."""
+    from recon.identifiability import assess_principal_point_sensitivity
+
+    ref = result.refine
+    if ref is None or not ref.ok or result.pointmaps is None:
+        return None
+    feats = result.pointmaps.features
+    cams = [v.intrinsics.resized_to(f.width, f.height) for v, f in zip(result.views, feats)]
+    names = [v.name for v in result.views]
+    guessed = [k for k in result.recon_idx if base_source(result.views[k].source) == "prior"]
+    estimated = [k for k in result.recon_idx if not is_given_source(result.views[k].source)]
+    try:
+        return assess_principal_point_sensitivity(ref, feats, cams, names, guessed, estimated)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        logger.info("principal-point sensitivity not computed (%s)", exc)
+        return None
 
 
 def reconstruct_dir(scene_dir: Path, opts: ReconOptions, depth_model: Any = None) -> tuple[Reconstruction, list[str]]:

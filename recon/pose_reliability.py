@@ -64,10 +64,14 @@ class PoseReliability:
     reasons: list[str] = field(default_factory=list)
     guessed_views: list[str] = field(default_factory=list)
     disagreement_deg: float | None = None
+    #: how far the poses rest on the held principal points (recon.identifiability
+    #: .PrincipalPointSensitivity.to_json: deg_per_px, view, principal_points_determined), or None
+    principal_point_sensitivity: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {"status": self.status, "reasons": list(self.reasons), "guessed_views": list(self.guessed_views),
-                "disagreement_deg": self.disagreement_deg}
+                "disagreement_deg": self.disagreement_deg,
+                "principal_point_sensitivity": self.principal_point_sensitivity}
 
     def summary(self) -> str:
         """One line: the status and its reasons."""

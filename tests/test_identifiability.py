@@ -196,3 +196,59 @@ def test_centre_bias_predicts_the_adjustment_with_the_principal_points_at_the_ce
     assert max(predicted.values()) > 0.1  # a few px off centre turns these cameras by tenths of a degree
     with pytest.raises(ValueError):
         centre_bias(problem, centres, "focal and principal point free")
+
+
+def test_principal_point_sensitivity_is_the_worst_turn_per_pixel():
+    """The reported turn per px of one held principal point matches the adjustment re-run with
+    that principal point moved by 2 px along x and along y (exact data, intrinsics held): between
+    the larger of the two turns and sqrt(2) times it (the spectral norm of a 3x2 response)."""
+    from recon.identifiability import principal_point_sensitivity
+
+    rng = np.random.default_rng(11)
+    cameras = _general_cameras(4, rng)
+    tracks, feats = _scene(cameras, CAM, 250, 0.0, rng)
+    problem, _ = problem_at_cameras(tracks, feats, [CAM] * 4, cameras)
+    per_px, view = principal_point_sensitivity(problem)
+    assert view is not None and 0.0 < per_px < 1.0
+    turns = []
+    for axis in (0, 1):
+        p = problem.copy()
+        p.c[view, axis] += 2.0
+        p.fixed_pose[:] = False
+        p.fixed_pose[0] = True
+        solve(p, max_iterations=100, tol=1e-14)
+        worst = 0.0
+        for i in range(4):
+            for j in range(i + 1, 4):
+                est, true = p.R[j] @ p.R[i].T, problem.R[j] @ problem.R[i].T
+                worst = max(worst, float(rotation_angle_deg(est @ true.T)) / 2.0)
+        turns.append(worst)
+    assert max(turns) <= 1.1 * per_px <= 1.1 * 1.1 * np.sqrt(2.0) * max(turns)
+    # a view whose principal point is free is not a held one; with every view free nothing is held
+    free_all, none = principal_point_sensitivity(problem, free_views=range(4))
+    assert none is None and np.isnan(free_all)
+
+
+def test_assess_sensitivity_says_whether_the_tracks_determine_the_principal_points():
+    """At a model (no truth needed): three views whose intrinsics were estimated leave their
+    principal points undetermined (6 known parameters < 8), six views in general position do
+    not; given intrinsics need nothing determined."""
+    from types import SimpleNamespace
+
+    from recon.identifiability import assess_principal_point_sensitivity
+    from recon.refine import triangulate_tracks
+
+    rng = np.random.default_rng(5)
+    cameras = _general_cameras(6, rng)
+    tracks, feats = _scene(cameras, CAM, 250, 0.3, rng)
+    names = [f"v{k}" for k in range(6)]
+    for n, determined in ((3, False), (6, True)):
+        kept, points = triangulate_tracks([t[:n] for t in tracks], feats[:n], [CAM] * n, cameras[:n])
+        refined = SimpleNamespace(tracks=kept, points=points, cam_to_world=cameras[:n])
+        out = assess_principal_point_sensitivity(refined, feats[:n], [CAM] * n, names[:n], estimated_views=range(n))
+        assert out is not None and out.determined is determined and 0.0 < out.deg_per_px < 1.0
+        assert out.view in names[:n] and "1 px turns the poses" in out.summary()
+        given = assess_principal_point_sensitivity(refined, feats[:n], [CAM] * n, names[:n])
+        assert given.determined and given.deg_per_px == pytest.approx(out.deg_per_px)
+    assert assess_principal_point_sensitivity(SimpleNamespace(tracks=[]), feats, [CAM] * 6, names) is None
+

@@ -117,6 +117,10 @@ def test_output_files(toy_run):
     # given intrinsics are held and not compared: the poses are reported unchecked, and why
     assert rep["poses"]["status"] == "unchecked" and "given" in rep["poses"]["reasons"][0]
     assert "Poses **unchecked**" in (out / "report.md").read_text()
+    # how far the poses rest on the (given) principal points, at the final model itself
+    pps = rep["poses"]["principal_point_sensitivity"]
+    assert pps["principal_points_determined"] and 0.0 < pps["deg_per_px"] < 1.0 and pps["view"] in TOY_VIEWS
+    assert "off by 1 px turns the poses by up to" in (out / "report.md").read_text()
     assert rep["alternative_cameras"] is None and not (out / "alternative_cameras.json").exists()
     # no temporary folders left beside the output
     assert [p.name for p in out.parent.iterdir() if p.name.startswith(".")] == []
