@@ -24,6 +24,11 @@ points, two cameras whose optical axes meet with free focal lengths - Bougnoux's
 cameras all aimed at one point: critical motions for self-calibration), the bound is inf rather
 than that direction being projected out (`calib.bundle.parameter_covariance(unidentified_as_inf=True)`).
 
+At a reconstruction's own final model (no truth), `assess_principal_point_sensitivity` gives the
+report's `poses.principal_point_sensitivity`: the largest turn of a relative rotation per px of one
+held principal point's error, and whether the tracks would determine the rotations with the
+estimated principal points free.
+
 Residual sigma: the residual RMS at the true cameras (degrees of freedom counted, at least
 `sigma_px`): keypoint noise plus the ground truth's own error, so the bounds err on the large side
 where the ground truth is imperfect; every bound scales linearly with it, their ratios do not. Outliers are removed by the
