@@ -4,8 +4,8 @@ intrinsics at the TRUE cameras.
 A benchmark run says how far one estimate landed; it does not say whether any estimator could have
 done better with the same data. This module answers that for a set of views with known cameras:
 the tracks are triangulated with the true cameras, and the bundle adjustment's Gauss-Newton
-information at that point (points eliminated, pose 0 fixed, the scale gauge removed by a
-pseudo-inverse: `calib.bundle.parameter_covariance`) is inverted with three freedoms:
+information at that point (points eliminated, the first observed pose fixed, the scale gauge
+removed by a pseudo-inverse: `calib.bundle.parameter_covariance`) is inverted with three freedoms:
 
 - "intrinsics held": the true K known (what a perfect cue gives);
 - "focal free": every focal length unknown, principal points known (a centred crop whose cue holds
@@ -30,10 +30,10 @@ held principal point's error, and whether the tracks would determine the rotatio
 estimated principal points free.
 
 Residual sigma: the residual RMS at the true cameras (degrees of freedom counted, at least
-`sigma_px`): keypoint noise plus the ground truth's own error, so the bounds err on the large side
-where the ground truth is imperfect; every bound scales linearly with it, their ratios do not. Outliers are removed by the
-true cameras (observations more than `max_error_px` off): the bound assumes perfect outlier
-rejection, so it is optimistic, never pessimistic.
+`sigma_px`), i.e. keypoint noise plus the ground truth's own error, which makes the bounds err on
+the large side where the ground truth is imperfect; every bound scales linearly with it, their
+ratios do not. Outliers are removed by the true cameras (observations more than `max_error_px`
+off), which makes them err on the small side: an estimator has to find its outliers itself.
 """
 
 from __future__ import annotations

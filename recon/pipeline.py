@@ -24,6 +24,7 @@ import contextlib
 import hashlib
 import json
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -600,7 +601,9 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     peer = _start_self_calibrated_peer(views, work, opts)
     pairs, max_ppv = pair_graph(len(work), opts)
     t0 = time.perf_counter()
+    kernels = _bundle_kernels_loading()  # beside the pairs' C code; joined before anything forks
     pm = pairwise_pointmaps(work, pairs, opts, max_ppv)
+    kernels.join()
     timings["pointmaps_s"] = time.perf_counter() - t0
     group = largest_connected_group(views, pm, skipped)
     align_cams = [align_intrinsics(w.intrinsics, opts.align_side) for w in work]
@@ -776,6 +779,17 @@ def reconstruct(images: Any, intrinsics: Mapping[str, Any] | None = None,
         logger.info("%s", sensitivity.summary())
     result.info["num_input_images"] = len(views) + len([n for n in skipped if n not in {v.name for v in views}])
     return result
+
+
+def _bundle_kernels_loading() -> threading.Thread:
+    """A started thread that loads calib.bundle's numba kernels (from numba's on-disk cache, about
+    0.4 s of Python the first time in a process): the calibration ran them in worker processes,
+    and the principal-point sensitivity at the end needs them in this one."""
+    from calib.bundle import warm_up
+
+    thread = threading.Thread(target=warm_up, name="bundle-kernels", daemon=True)
+    thread.start()
+    return thread
 
 
 def _principal_point_sensitivity(result: Reconstruction):
