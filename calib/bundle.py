@@ -436,6 +436,17 @@ def reduced_information(p: BundleProblem, layout: _Layout | None = None) -> tupl
     return S, np.concatenate([free.reshape(-1), np.ones(nM, dtype=bool)])
 
 
+def scaled_eigh(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(d, evals, evecs, keep): the eigen-decomposition of the Jacobi-scaled S / (d d^T), d the
+    square roots of S's diagonal, and the mask of the eigenvalues kept by a pseudo-inverse (above
+    1e-10 of the largest). The scaling makes parameters of very different units (radians, pixels,
+    log focal) and the scale gauge (one null direction) tractable. LinAlgError from eigh passes."""
+    d = np.sqrt(np.clip(np.diag(S), 1e-150, 1e150))
+    evals, evecs = np.linalg.eigh(S / np.outer(d, d))
+    keep = evals > 1e-10 * max(float(evals.max()), 1e-300)
+    return d, evals, evecs, keep
+
+
 def parameter_covariance(p: BundleProblem, layout: _Layout | None = None, unidentified_as_inf: bool = False
                          ) -> np.ndarray:
     """Covariance of every camera parameter (per camera, CAM_DOF in the order rotation (the left
@@ -453,15 +464,10 @@ def parameter_covariance(p: BundleProblem, layout: _Layout | None = None, uniden
     if not np.all(np.isfinite(Sf)) or np.max(np.abs(np.diag(Sf)), initial=0.0) > 1e60:
         # a degenerate reconstruction (points at a camera centre, overflowing Jacobians): no covariance
         return full
-    # Jacobi scaling before the pseudo-inverse: parameters of very different units (radians,
-    # pixels, log focal) and the scale gauge (one null direction) are then handled robustly
-    d = np.sqrt(np.clip(np.diag(Sf), 1e-150, 1e150))
-    Sn = Sf / np.outer(d, d)
     try:
-        evals, evecs = np.linalg.eigh(Sn)
+        d, evals, evecs, keep = scaled_eigh(Sf)
     except np.linalg.LinAlgError:
         return full
-    keep = evals > 1e-10 * max(float(evals.max()), 1e-300)
     cov_f = (evecs[:, keep] / evals[keep]) @ evecs[:, keep].T / np.outer(d, d)
     unidentified = unidentified_parameters(p, free_full, d, evecs[:, ~keep]) if unidentified_as_inf else None
     r, _ = _point_terms(p)
@@ -480,7 +486,7 @@ def parameter_covariance(p: BundleProblem, layout: _Layout | None = None, uniden
 
 
 def unidentified_parameters(p: BundleProblem, free_full: np.ndarray, d: np.ndarray, null: np.ndarray,
-                  tol: float = 1e-3) -> np.ndarray:
+                            tol: float = 1e-3) -> np.ndarray:
     """Free parameters (in the order of the free ones) that a null direction of the Jacobi-scaled
     reduced system other than the scale gauge involves. The scale gauge (the world scaled about the
     fixed observed camera's centre C, the points with it) moves each translation along t_i + R_i C; in the

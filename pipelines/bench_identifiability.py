@@ -44,6 +44,7 @@ def measure_bound(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
     from recon.features import extract_features, match_features
     from recon.identifiability import centre_bias, pose_bounds, problem_at_cameras
     from recon.pointmaps import StereoOptions
+    from recon.pose_reliability import principal_point_offset_px
     from recon.self_calibration import fundamental_tracks
 
     views = ctx.zds.views
@@ -60,9 +61,7 @@ def measure_bound(ctx: BenchContext, row: str, rec: dict[str, Any]) -> str:
     centres = np.array([[(v.intrinsics.width - 1) / 2.0, (v.intrinsics.height - 1) / 2.0] for v in views])
     bias = centre_bias(problem, centres, views=[k for k in range(n) if seen[k] > 0])
     rec["centre_bias_deg"] = max(bias.values(), default=float("nan"))
-    rec["true_principal_point_offset_px"] = {names[k]: float(np.hypot(*(np.array([views[k].intrinsics.cx,
-                                                                                   views[k].intrinsics.cy])
-                                                                         - centres[k]))) for k in range(n)}
+    rec["true_principal_point_offset_px"] = {v.name: principal_point_offset_px(v.intrinsics) for v in views}
     rec.update({"registered": int((seen > 0).sum()), "ok": True, "tracks": kept,
                 "tracks_3plus": int(sum(1 for k in np.bincount(problem.obs_pt) if k >= 3)),
                 "observations_per_view": {names[k]: int(seen[k]) for k in range(n)},

@@ -110,16 +110,45 @@ def problem_at_model(tracks: Sequence[np.ndarray], points: np.ndarray, features:
     world `points`, the cameras as given (square pixels: fx is the focal; cam-to-world, OpenCV
     axes), every camera held (set refine_f / refine_c / fixed_pose to use it)."""
     w2c = [np.linalg.inv(np.asarray(T, np.float64)) for T in cam_to_world]
-    obs_cam = np.concatenate([tr[:, 0] for tr in tracks]).astype(np.int64)
-    obs_pt = np.concatenate([np.full(len(tr), n) for n, tr in enumerate(tracks)]).astype(np.int64)
-    obs_uv = np.concatenate([features[int(v)].keypoints[int(kp)][None] for tr in tracks for v, kp in tr])
+    obs = np.concatenate([np.asarray(tr, np.int64) for tr in tracks])
+    obs_cam, obs_kp = obs[:, 0], obs[:, 1]
+    obs_pt = np.repeat(np.arange(len(tracks), dtype=np.int64), [len(tr) for tr in tracks])
+    obs_uv = np.empty((len(obs), 2))
+    for v in np.unique(obs_cam):
+        at = obs_cam == v
+        obs_uv[at] = features[int(v)].keypoints[obs_kp[at]]
     n = len(cam_to_world)
     return BundleProblem(
         R=np.stack([T[:3, :3] for T in w2c]), t=np.stack([T[:3, 3] for T in w2c]),
         f=np.array([float(k.fx) for k in intrinsics]), c=np.array([[k.cx, k.cy] for k in intrinsics], np.float64),
-        points=np.asarray(points, np.float64).reshape(-1, 3).copy(), obs_cam=obs_cam, obs_pt=obs_pt,
-        obs_uv=obs_uv.astype(np.float64), refine_f=np.zeros(n, bool), refine_c=np.zeros(n, bool),
+        points=np.asarray(points, np.float64).reshape(-1, 3).copy(), obs_cam=obs_cam.copy(), obs_pt=obs_pt,
+        obs_uv=obs_uv, refine_f=np.zeros(n, bool), refine_c=np.zeros(n, bool),
         fixed_pose=np.ones(n, bool), sigma_point=float(sigma_px))
+
+
+def _with_freedom(problem: BundleProblem, free_focal: np.ndarray, free_pp: np.ndarray
+                  ) -> tuple[BundleProblem, np.ndarray]:
+    """A copy of `problem` with the given focal lengths and principal points free and every pose
+    free but the first observed one (the gauge); cameras without observations stay as they are.
+    Returns (copy, mask of the observed cameras)."""
+    p = problem.copy()
+    observed = np.isin(np.arange(p.n_cams), p.obs_cam)
+    p.refine_f[:] = np.asarray(free_focal, bool) & observed
+    p.refine_c[:] = np.asarray(free_pp, bool) & observed
+    p.fixed_pose[:] = ~observed
+    p.fixed_pose[int(np.flatnonzero(observed)[0])] = True
+    return p, observed
+
+
+def _relative_turn(p: BundleProblem, delta: np.ndarray, undetermined: np.ndarray, i: int, j: int) -> float:
+    """The change (deg) of the relative rotation of views i, j under a parameter change `delta`
+    (one vector: its norm; a matrix of unit changes: its spectral norm), w_j - R_ij w_i for the
+    camera-frame rotation increments w; inf where a rotation involved is not determined."""
+    ri, rj = slice(i * CAM_DOF, i * CAM_DOF + 3), slice(j * CAM_DOF, j * CAM_DOF + 3)
+    if undetermined[ri].any() or undetermined[rj].any():
+        return float("inf")
+    turn = delta[rj] - (p.R[j] @ p.R[i].T) @ delta[ri]
+    return float(np.degrees(np.linalg.norm(turn, 2 if turn.ndim == 2 else None)))
 
 
 def pose_bound(problem: BundleProblem, freedom: str, views: Sequence[int] | None = None,
@@ -130,13 +159,8 @@ def pose_bound(problem: BundleProblem, freedom: str, views: Sequence[int] | None
     observations held). `views` restricts the pairs reported (default all cameras)."""
     refine_f, refine_c = FREEDOMS[freedom]
     n = problem.n_cams
-    p = problem.copy()
-    observed = np.isin(np.arange(n), p.obs_cam)  # a camera without observations stays as it is
     chosen = np.ones(n, bool) if free_views is None else np.isin(np.arange(n), [int(v) for v in free_views])
-    p.refine_f[:] = refine_f & observed & chosen
-    p.refine_c[:] = refine_c & observed & chosen
-    p.fixed_pose[:] = ~observed
-    p.fixed_pose[int(np.flatnonzero(observed)[0])] = True
+    p, _ = _with_freedom(problem, refine_f & chosen, refine_c & chosen)
     cov = parameter_covariance(p, unidentified_as_inf=True)
     views = list(range(n)) if views is None else [int(v) for v in views]
 
@@ -182,35 +206,23 @@ def _principal_point_response(problem: BundleProblem, free_focal: np.ndarray, fr
     `undetermined` the parameters a null direction other than the scale involves, `held` the
     cameras whose principal points are perturbed (observed and not free). Cameras without
     observations stay as they are."""
-    from calib.bundle import reduced_information, unidentified_parameters
+    from calib.bundle import reduced_information, scaled_eigh, unidentified_parameters
 
-    n = problem.n_cams
-    p = problem.copy()
-    observed = np.isin(np.arange(n), p.obs_cam)
-    p.refine_f[:] = np.asarray(free_focal, bool) & observed
-    p.refine_c[:] = observed  # every observed principal point in the system: the held ones are the perturbed block
-    p.fixed_pose[:] = ~observed
-    p.fixed_pose[int(np.flatnonzero(observed)[0])] = True
+    # every observed principal point in the system: the held ones are the perturbed block
+    p, observed = _with_freedom(problem, free_focal, np.ones(problem.n_cams, bool))
     S, free = reduced_information(p)
     held = [int(i) for i in np.flatnonzero(observed & ~np.asarray(free_pp, bool))]
     b_cols = [i * CAM_DOF + k for i in held for k in (7, 8)]
     b = np.zeros(len(free), bool)
     b[b_cols] = True
     a = free & ~b
-    Saa = S[np.ix_(a, a)]
-    d = np.sqrt(np.clip(np.diag(Saa), 1e-150, 1e150))
-    evals, evecs = np.linalg.eigh(Saa / np.outer(d, d))
-    keep = evals > 1e-10 * max(float(evals.max()), 1e-300)
+    d, evals, evecs, keep = scaled_eigh(S[np.ix_(a, a)])
     rhs = -S[np.ix_(a, np.array(b_cols, dtype=int))] if b_cols else np.zeros((int(a.sum()), 0))
     response = np.zeros((len(free), len(b_cols)))
     response[a] = (evecs[:, keep] @ ((evecs[:, keep].T @ (rhs / d[:, None])) / evals[keep][:, None])) / d[:, None]
     undetermined = np.zeros(len(free), bool)
     undetermined[a] = unidentified_parameters(p, a, d, evecs[:, ~keep])
     return p, response, undetermined, held
-
-
-def _rotation_rows(i: int) -> slice:
-    return slice(i * CAM_DOF, i * CAM_DOF + 3)
 
 
 def centre_bias(problem: BundleProblem, centres: np.ndarray, freedom: str = "focal free",
@@ -233,11 +245,7 @@ def centre_bias(problem: BundleProblem, centres: np.ndarray, freedom: str = "foc
     out: dict[tuple[int, int], float] = {}
     for k, i in enumerate(views):
         for j in views[k + 1:]:
-            if undetermined[_rotation_rows(i)].any() or undetermined[_rotation_rows(j)].any():
-                out[(i, j)] = float("inf")
-                continue
-            Rij = p.R[j] @ p.R[i].T
-            out[(i, j)] = float(np.degrees(np.linalg.norm(da[_rotation_rows(j)] - Rij @ da[_rotation_rows(i)])))
+            out[(i, j)] = _relative_turn(p, da, undetermined, i, j)
     return out
 
 
@@ -251,17 +259,13 @@ def principal_point_sensitivity(problem: BundleProblem, free_views: Sequence[int
     free = np.zeros(n, bool)
     free[[int(v) for v in free_views]] = True
     p, response, undetermined, held = _principal_point_response(problem, free, free)
-    observed = [int(i) for i in np.flatnonzero(np.isin(np.arange(n), p.obs_cam))]
+    observed = [int(i) for i in np.unique(p.obs_cam)]
     worst, worst_view = float("nan"), None
     for col, v in enumerate(held):
         cols = response[:, 2 * col:2 * col + 2]
         for k, i in enumerate(observed):
             for j in observed[k + 1:]:
-                if undetermined[_rotation_rows(i)].any() or undetermined[_rotation_rows(j)].any():
-                    turn = float("inf")
-                else:
-                    Rij = p.R[j] @ p.R[i].T
-                    turn = float(np.degrees(np.linalg.norm(cols[_rotation_rows(j)] - Rij @ cols[_rotation_rows(i)], 2)))
+                turn = _relative_turn(p, cols, undetermined, i, j)
                 if not turn <= worst:  # also replaces the initial nan
                     worst, worst_view = turn, v
     return worst, worst_view

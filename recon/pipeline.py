@@ -601,11 +601,14 @@ def reconstruct_views(views: list[InputView], opts: ReconOptions, skipped: dict[
     peer = _start_self_calibrated_peer(views, work, opts)
     pairs, max_ppv = pair_graph(len(work), opts)
     t0 = time.perf_counter()
-    kernels = _bundle_kernels_loading()  # beside the pairs' C code; joined before anything forks
+    # the sensitivity after the refinement needs them: loaded beside the pairs' C code, joined
+    # before anything forks
+    kernels = _bundle_kernels_loading() if opts.refine else None
     try:
         pm = pairwise_pointmaps(work, pairs, opts, max_ppv)
     finally:
-        kernels.join()
+        if kernels is not None:
+            kernels.join()
     timings["pointmaps_s"] = time.perf_counter() - t0
     group = largest_connected_group(views, pm, skipped)
     align_cams = [align_intrinsics(w.intrinsics, opts.align_side) for w in work]
